@@ -1,0 +1,1 @@
+"""holocap: holistic markerless performance capture."""
