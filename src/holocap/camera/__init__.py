@@ -1,0 +1,33 @@
+"""Camera layer: the pinhole model, pose and alignment tools, and camera files.
+
+A low layer: depends only on torch, numpy, OpenCV, roma, scipy and the standard library.
+Conventions and file formats: docs/CAMERAS.md.
+"""
+
+from .alignment import average_relative_rotations, average_rotations, relative_rotations, umeyama
+from .cameras import DEFAULT_LONG_SIDE_FOV_DEG, Y_UP_FROM_Z_UP, Cameras, default_intrinsics
+from .files import CameraFileError, load_cameras_json, load_qualisys_calibration, save_cameras_json
+from .pnp import MIN_PNP_POINTS, PnPError, PnPResult, solve_pnp
+from .projection import Projection, distort, project_points
+
+__all__ = [
+    "DEFAULT_LONG_SIDE_FOV_DEG",
+    "MIN_PNP_POINTS",
+    "Y_UP_FROM_Z_UP",
+    "CameraFileError",
+    "Cameras",
+    "PnPError",
+    "PnPResult",
+    "Projection",
+    "average_relative_rotations",
+    "average_rotations",
+    "default_intrinsics",
+    "distort",
+    "load_cameras_json",
+    "load_qualisys_calibration",
+    "project_points",
+    "relative_rotations",
+    "save_cameras_json",
+    "solve_pnp",
+    "umeyama",
+]
