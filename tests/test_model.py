@@ -208,3 +208,31 @@ def test_landmark_set_validation_and_round_trip(tmp_path):
         LandmarkSet("demo", ("a",), np.array([[0, 1]]), np.array([[0.5, 0.6]]), num_vertices=10)
     with pytest.raises(LandmarkSetError, match=r"\[0, 10\)"):
         LandmarkSet("demo", ("a",), np.array([[0, 11]]), np.array([[0.5, 0.5]]), num_vertices=10)
+
+
+def test_matches_raw_anny_forward(model, generator):
+    """Same shape and pose through Anny's own forward pass: same joints, same skin away from the eyes."""
+    import roma
+
+    params = random_params(model, 3, generator, pose_std=0.3)
+    params = params.replace(expression=torch.zeros_like(params.expression),
+                            global_orient=torch.zeros_like(params.global_orient),
+                            transl=torch.zeros_like(params.transl))
+    with torch.no_grad():
+        ours = model(params)
+        anny_rotations = roma.rotvec_to_rotmat(model._pose_rotvecs_anny(params)).double()
+        deltas = roma.Rigid(anny_rotations, torch.zeros(*anny_rotations.shape[:2], 3, dtype=torch.float64))
+        local = torch.zeros(len(model.anny.local_change_labels), dtype=torch.float64)
+        local[model._local_change_positions] = torch.cat(
+            [params.body_shape[6:], params.face_shape, params.hand_shape]).double()
+        reference = model.anny(deltas.to_homogeneous(), phenotype_kwargs=params.body_shape[None, :6].double(),
+                               local_changes_kwargs=local[None])
+    to_model = model.anny_to_model.double()
+    joints = reference["bone_poses"][..., :3, 3] @ to_model.T
+    torch.testing.assert_close(ours.joints.double(), joints, atol=1e-5, rtol=0)
+    original_eye_bones = torch.isin(model.anny.vertex_bone_indices.long(),
+                                    torch.tensor([model.bone_labels.index(e) for e in ("eye.L", "eye.R")]))
+    away_from_eyes = ~(original_eye_bones & (model.anny.vertex_bone_weights > 0)).any(dim=1)
+    vertices = reference["vertices"] @ to_model.T
+    torch.testing.assert_close(ours.vertices.double()[:, away_from_eyes], vertices[:, away_from_eyes],
+                               atol=2e-5, rtol=0)

@@ -149,7 +149,7 @@ class HumanModel(torch.nn.Module):
         self.faces = anny_model.faces.clone()
         self._init_parameter_layout(anny_model)
         self._init_geometry(anny_model, dtype)
-        self._subset_cache: dict[tuple[str, ...], dict[str, torch.Tensor]] = {}
+        self._subset_cache: dict[tuple[str, ...], _LandmarkSubset] = {}
 
     # ------------------------------------------------------------------ layout
     def _init_parameter_layout(self, anny_model) -> None:
@@ -252,9 +252,15 @@ class HumanModel(torch.nn.Module):
 
         buffer("template_bone_heads", anny_model.template_bone_heads)
         buffer("template_bone_tails", anny_model.template_bone_tails)
-        for part, columns in (("identity", self._identity_columns), ("expression", self._expression_columns)):
-            buffer(f"{part}_bone_heads_blendshapes", anny_model.bone_heads_blendshapes[columns])
-            buffer(f"{part}_bone_tails_blendshapes", anny_model.bone_tails_blendshapes[columns])
+        buffer("identity_bone_heads_blendshapes", anny_model.bone_heads_blendshapes[self._identity_columns])
+        buffer("identity_bone_tails_blendshapes", anny_model.bone_tails_blendshapes[self._identity_columns])
+        # Expressions move a few bones (neck02/03 and the tongue): keep only those, (E, Jm, 3).
+        expression_heads = anny_model.bone_heads_blendshapes[self._expression_columns]
+        expression_tails = anny_model.bone_tails_blendshapes[self._expression_columns]
+        moved_bones = ((expression_heads.abs() + expression_tails.abs()).amax(dim=(0, 2)) > 0).nonzero().flatten()
+        self.register_buffer("expression_moved_bones", moved_bones, persistent=False)
+        buffer("expression_bone_heads_blendshapes", expression_heads[:, moved_bones])
+        buffer("expression_bone_tails_blendshapes", expression_tails[:, moved_bones])
         buffer("bone_rolls_rotmat", anny_model.bone_rolls_rotmat)
         buffer("y_axis", anny_model.y_axis)
         buffer("degenerate_rotation", anny_model.degenerate_rotation)
@@ -443,14 +449,26 @@ class HumanModel(torch.nn.Module):
 
     # ----------------------------------------------------------------- forward
     def identity_coefficients(self, params: HumanParams) -> torch.Tensor:
-        """(1, K) coefficients of the identity (phenotype + local change) blendshapes."""
-        phenotypes = params.body_shape[:NUM_PHENOTYPES][None].to(torch.float64)
+        """(1, K) coefficients of the identity blendshapes: Anny's phenotype basis, then local changes.
+
+        The same coefficients as ``Anny._get_phenotype_blendshape_coefficients``, whose local
+        changes are written one column at a time (254 autograd nodes per pass); here they are
+        one vectorised split into (positive, negative) target weights.
+        """
+        from anny.models.phenotype import phenotype_blendshape_weights
+
+        anny_model = self.anny
+        phenotypes = params.body_shape[:NUM_PHENOTYPES][None].to(anny_model.dtype)
+        phenotype_weights = phenotype_blendshape_weights(
+            phenotypes, anny_model.phenotype_labels, anny_model.anchors,
+            anny_model.stacked_phenotype_blend_shapes_mask, extrapolate=anny_model.extrapolate_phenotypes)
+        if anny_model.phenotype_blendshape_projection is not None:
+            phenotype_weights = phenotype_weights @ anny_model.phenotype_blendshape_projection
         local = torch.cat([params.body_shape[NUM_PHENOTYPES:], params.face_shape, params.hand_shape])
         local = local.new_zeros(self._anny_local_change_count).index_put((self._local_change_positions,), local)
-        local = local[None].to(torch.float64)
-        no_expression = phenotypes.new_zeros(1, len(self.expression_labels))
-        coefficients = self.anny._get_phenotype_blendshape_coefficients(phenotypes, local, no_expression)
-        return coefficients[:, self._identity_columns].to(self.dtype)
+        # Anny's split, gradient 1 at zero on the positive side so no local change is ever dead.
+        split = torch.stack([local * (local >= 0), -local * (local < 0)], dim=1).reshape(1, -1)
+        return torch.cat([phenotype_weights.to(self.dtype), split], dim=1)
 
     def _pose_rotvecs_anny(self, params: HumanParams) -> torch.Tensor:
         """(F, J, 3) bone rotations in Anny's axes and bone order (root: identity)."""
@@ -477,22 +495,11 @@ class HumanModel(torch.nn.Module):
         identity = self.identity_coefficients(params)  # (1, K)
         expression = params.expression  # (F, E)
 
-        heads = (self.template_bone_heads + torch.einsum("k,kjd->jd", identity[0], self.identity_bone_heads_blendshapes)
-                 + torch.einsum("fe,ejd->fjd", expression, self.expression_bone_heads_blendshapes))
-        tails = (self.template_bone_tails + torch.einsum("k,kjd->jd", identity[0], self.identity_bone_tails_blendshapes)
-                 + torch.einsum("fe,ejd->fjd", expression, self.expression_bone_tails_blendshapes))
-        import anny.utils.kinematics as kinematics
-
-        rest_poses = kinematics.get_bone_poses(heads, tails, self.bone_rolls_rotmat.expand(frames, -1, -1, -1),
-                                               y_axis=self.y_axis, degenerate_rotation=self.degenerate_rotation)
-        # Anny's rig convention: the root bone has the identity rest orientation.
-        rest_rotations = torch.cat([torch.eye(3, dtype=self.dtype, device=heads.device).expand(frames, 1, 3, 3),
-                                    rest_poses[:, 1:, :3, :3]], dim=1)
-        rest_poses = roma.Rigid(rest_rotations, rest_poses[..., :3, 3]).to_homogeneous()
-        rotations = roma.rotvec_to_rotmat(self._pose_rotvecs_anny(params))
-        deltas = roma.Rigid(rotations, torch.zeros_like(rotations[..., 0])).to_homogeneous()
-        transforms, poses = kinematics.forward_kinematic(
-            (self.kinematic_chain_levels, self.kinematic_chain_indices), rest_poses, deltas, "local-ref", None)
+        heads, rest_rotations = self._rest_skeleton(identity, expression)
+        rotations, positions = self._forward_kinematics(roma.rotvec_to_rotmat(self._pose_rotvecs_anny(params)), heads)
+        # Skinning transforms T_c = [G_c | w_c - G_c h_c]: rest → posed, in Anny's frame.
+        transforms = roma.Rigid(rotations, positions - (rotations @ heads[..., None])[..., 0]).to_homogeneous()
+        poses = roma.Rigid(rotations @ rest_rotations, positions).to_homogeneous()  # posed bone frames
 
         # World placement: x_world = R_g A x_anny + t (the root sits at the origin of Anny's posed frame).
         to_world = roma.rotvec_to_rotmat(params.global_orient) @ self.anny_to_model  # (F, 3, 3)
@@ -520,19 +527,86 @@ class HumanModel(torch.nn.Module):
 
         if landmark_sets:
             subset = self._landmark_subset(tuple(landmark_sets))
-            rest = (subset["template"] + torch.einsum("k,kvd->vd", identity[0], subset["identity"])
-                    + torch.einsum("fe,evd->fvd", expression, subset["expression"]))
-            # Dense LBS restricted to the bones this subset uses: one matmul instead of a gather.
-            blend = torch.einsum("vj,fjab->fvab", subset["skin_weights"], transforms[:, subset["bones"], :3, :])
-            skinned = (blend[..., :3] * rest[..., None, :]).sum(-1) + blend[..., 3]
-            skinned = place(skinned)
-            for landmark_set in landmark_sets:
-                rows, weights = subset[f"rows:{landmark_set.name}"], subset[f"weights:{landmark_set.name}"]
-                output.landmarks[landmark_set.name] = (skinned[:, rows] * weights[..., None]).sum(dim=-2)
+            rest = (subset.template + torch.einsum("k,kvd->vd", identity[0], subset.identity)
+                    + torch.einsum("fe,evd->fvd", expression, subset.expression))
+            blend = torch.cat([torch.einsum("vj,fjab->fvab", skin_weights, transforms[:, bones, :3, :])
+                               for bones, skin_weights in subset.groups], dim=1)  # (F, n, 3, 4)
+            skinned = place(torch.einsum("fvab,fvb->fva", blend[..., :3], rest) + blend[..., 3])
+            # Every landmark of every set at once, as one sparse (ΣL, n) product.
+            points = torch.sparse.mm(subset.combination, skinned.permute(1, 0, 2).reshape(skinned.shape[1], -1))
+            points = points.reshape(-1, frames, 3).permute(1, 0, 2)
+            for landmark_set, rows in zip(landmark_sets, subset.set_rows):
+                output.landmarks[landmark_set.name] = points[:, rows]
         return output
 
-    def _landmark_subset(self, landmark_sets: tuple[LandmarkSet, ...]) -> dict[str, torch.Tensor]:
-        """Model data restricted to the vertices the landmark sets use (computed once per combination)."""
+    def _rest_skeleton(self, identity: torch.Tensor, expression: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Rest bone heads (F, J, 3) and rest bone orientations (F, J, 3, 3), in Anny's frame.
+
+        The identity sets them once; the few bones expressions move (neck and tongue) are
+        recomputed per frame. Orientations follow Anny's Blender convention (head→tail and
+        roll), the root's being the identity.
+        """
+        import anny.utils.kinematics as kinematics
+
+        def orientations(heads, tails, rolls):
+            return kinematics.get_bone_poses(heads, tails, rolls, y_axis=self.y_axis,
+                                             degenerate_rotation=self.degenerate_rotation)[..., :3, :3]
+
+        heads = self.template_bone_heads + torch.einsum("k,kjd->jd", identity[0], self.identity_bone_heads_blendshapes)
+        tails = self.template_bone_tails + torch.einsum("k,kjd->jd", identity[0], self.identity_bone_tails_blendshapes)
+        rest = orientations(heads[None], tails[None], self.bone_rolls_rotmat)
+        rest = torch.cat([torch.eye(3, dtype=self.dtype, device=heads.device)[None, None], rest[:, 1:]], dim=1)
+        moved = self.expression_moved_bones
+        frames = expression.shape[0]
+        moved_heads = heads[moved] + torch.einsum("fe,ejd->fjd", expression, self.expression_bone_heads_blendshapes)
+        moved_tails = tails[moved] + torch.einsum("fe,ejd->fjd", expression, self.expression_bone_tails_blendshapes)
+        moved_rest = orientations(moved_heads, moved_tails, self.bone_rolls_rotmat[:, moved].expand(frames, -1, -1, -1))
+        return (heads.expand(frames, -1, -1).index_copy(1, moved, moved_heads),
+                rest.expand(frames, -1, -1, -1).index_copy(1, moved, moved_rest))
+
+    def _forward_kinematics(self, rotations: torch.Tensor, heads: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Accumulated rotations G (F, J, 3, 3) and posed bone heads w (F, J, 3).
+
+        In the ``local-ref`` parameterisation each bone's rotation D_c acts in world-aligned
+        rest axes, so the chain reduces to G_c = G_p D_c and w_c = w_p + G_p (h_c - h_p), the
+        root staying at the origin; the rest orientations cancel out of the skinning. This is
+        what ``anny.utils.kinematics.forward_kinematic`` computes on 4x4 matrices (checked in
+        tests/test_model.py); written on 3x3 rotations and batched matmuls it is 2-3x faster
+        on the CPU, which matters because fitting runs it thousands of times.
+        """
+        local, order, inverse, _ = self.kinematic_chain_indices
+        rotations, heads = rotations[:, order], heads[:, order]
+        accumulated, positions = [rotations[:, :1]], [torch.zeros_like(heads[:, :1])]
+        previous = (0, 1)
+        for first, last in self.kinematic_chain_levels[1:]:
+            parents = local[first:last]
+            parent_rotation = accumulated[-1][:, parents]
+            parent_heads = heads[:, previous[0]:previous[1]][:, parents]
+            accumulated.append(parent_rotation @ rotations[:, first:last])
+            offsets = (parent_rotation @ (heads[:, first:last] - parent_heads)[..., None])[..., 0]
+            positions.append(positions[-1][:, parents] + offsets)
+            previous = (first, last)
+        return torch.cat(accumulated, dim=1)[:, inverse], torch.cat(positions, dim=1)[:, inverse]
+
+    def _bone_part(self, bone: int) -> str:
+        """The body part a bone belongs to, for grouping landmark vertices (see ``_landmark_subset``)."""
+        label = self.bone_labels[bone]
+        if label in self.left_hand_joint_labels or label == "wrist.L":
+            return "left_hand"
+        if label in self.right_hand_joint_labels or label == "wrist.R":
+            return "right_hand"
+        if label in (HEAD_BONE, *EYE_BONES) or label.startswith(("neck", "tongue")):
+            return "head"
+        return "body"
+
+    def _landmark_subset(self, landmark_sets: tuple[LandmarkSet, ...]) -> _LandmarkSubset:
+        """Model data restricted to the vertices the landmark sets use (computed once per combination).
+
+        Vertices are grouped by the body part of their main bone, and each group is skinned by
+        a dense product over only the bones it uses: face vertices touch a handful of bones,
+        so one dense product over every bone would cost ~10x more, and a per-vertex gather of
+        bone transforms more still.
+        """
         key = tuple(s.fingerprint for s in landmark_sets)
         if key in self._subset_cache:
             return self._subset_cache[key]
@@ -541,24 +615,48 @@ class HumanModel(torch.nn.Module):
                 raise ValueError(f"landmark set '{landmark_set.name}' is defined on {landmark_set.num_vertices} "
                                  f"vertices, the model has {self.num_vertices}")
         used = np.unique(np.concatenate([s.vertex_indices.ravel() for s in landmark_sets]))
-        used_t = torch.as_tensor(used, device=self.template_vertices.device)
-        weights = self.vertex_bone_weights[used_t]
-        indices = self.vertex_bone_indices[used_t].long()
-        bones = torch.unique(indices[weights > 0])
-        dense = torch.zeros(len(used), len(self.bone_labels), dtype=self.dtype, device=weights.device)
-        dense.scatter_add_(1, indices, weights)
-        subset = {
-            "template": self.template_vertices[used_t],
-            "identity": self.identity_blendshapes[:, used_t],
-            "expression": self.expression_blendshapes[:, used_t],
-            "skin_weights": dense[:, bones],
-            "bones": bones,
-        }
+        weights = self.vertex_bone_weights[torch.as_tensor(used)]
+        indices = self.vertex_bone_indices[torch.as_tensor(used)].long()
+        parts = np.array([self._bone_part(int(indices[i, weights[i].argmax()])) for i in range(len(used))])
+        used = np.concatenate([used[parts == part] for part in sorted(set(parts))])
+        groups, start = [], 0
+        for part in sorted(set(parts)):
+            rows = torch.as_tensor(used[start:start + int((parts == part).sum())])
+            group_weights, group_indices = self.vertex_bone_weights[rows], self.vertex_bone_indices[rows].long()
+            bones = torch.unique(group_indices[group_weights > 0])
+            dense = torch.zeros(len(rows), len(self.bone_labels), dtype=self.dtype)
+            dense.scatter_add_(1, group_indices, group_weights)
+            groups.append((bones, dense[:, bones]))
+            start += len(rows)
+        used_t = torch.as_tensor(used)
         position = {int(v): i for i, v in enumerate(used)}
-        for landmark_set in landmark_sets:
-            rows = np.vectorize(position.__getitem__)(landmark_set.vertex_indices)
-            subset[f"rows:{landmark_set.name}"] = torch.as_tensor(rows, device=weights.device)
-            subset[f"weights:{landmark_set.name}"] = torch.as_tensor(landmark_set.weights, dtype=self.dtype,
-                                                                     device=weights.device)
+        columns = np.vectorize(position.__getitem__)(np.concatenate([s.vertex_indices for s in landmark_sets]))
+        rows = np.repeat(np.arange(len(columns)), columns.shape[1])
+        combination = torch.sparse_coo_tensor(
+            torch.as_tensor(np.stack([rows, columns.ravel()])),
+            torch.as_tensor(np.concatenate([s.weights for s in landmark_sets]).ravel(), dtype=self.dtype),
+            size=(len(columns), len(used)), check_invariants=True).coalesce()
+        bounds = np.cumsum([0] + [len(s) for s in landmark_sets])
+        subset = _LandmarkSubset(
+            template=self.template_vertices[used_t], identity=self.identity_blendshapes[:, used_t],
+            expression=self.expression_blendshapes[:, used_t], groups=groups, combination=combination,
+            set_rows=[slice(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:])])
         self._subset_cache[key] = subset
         return subset
+
+
+@dataclass
+class _LandmarkSubset:
+    """Model data for the vertices a combination of landmark sets uses (n of them).
+
+    template (n, 3), identity (K, n, 3), expression (E, n, 3); groups: per body part, the
+    bones its vertices use (Jg,) and their dense skinning weights (ng, Jg), in row order;
+    combination: sparse (ΣL, n) landmark weights of all sets stacked; set_rows: each set's rows.
+    """
+
+    template: torch.Tensor
+    identity: torch.Tensor
+    expression: torch.Tensor
+    groups: list[tuple[torch.Tensor, torch.Tensor]]
+    combination: torch.Tensor
+    set_rows: list[slice]
