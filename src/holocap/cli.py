@@ -1,0 +1,78 @@
+"""The ``holocap`` command line: thin wrappers over the library, clear messages on bad input."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+app = typer.Typer(add_completion=False, no_args_is_help=True,
+                  help="holocap: holistic markerless performance capture.")
+
+
+@app.callback()
+def main() -> None:
+    """holocap: holistic markerless performance capture."""
+
+
+@app.command()
+def demo(out: Path = typer.Option(Path("out/demo"), help="Folder for the results.")) -> None:
+    """Build the whole-human model and write its neutral and an expressive posed mesh.
+
+    Until capture lands this is the main job's stand-in: it exercises the model end to end
+    (shape, expression, gaze, tongue, pose) and writes files anyone can open.
+    """
+    import torch
+    import trimesh
+
+    from holocap.model import HumanModel
+    from holocap.model.body_joints import body_joint_set
+
+    out.mkdir(parents=True, exist_ok=True)
+    typer.echo("building the model (the first run builds Anny's cache, about a minute)...")
+    model = HumanModel()
+    joints = body_joint_set()
+    params = model.neutral_params(2)
+    # Frame 1: a smile, open jaw, tongue out and up, gaze to the left, a wave of the right arm.
+    expression = params.expression.clone()
+    for label, value in (("mouthSmileLeft", 0.8), ("mouthSmileRight", 0.8), ("jawOpen", 0.5), ("tongueOut", 0.7)):
+        expression[1, model.expression_labels.index(label)] = value
+    tongue = params.tongue.clone()
+    tongue[1, model.tongue_joint_labels.index("tongue01"), 0] = -0.3
+    eye_pose = params.eye_pose.clone()
+    eye_pose[1, :, 1] = 0.35
+    body_pose = params.body_pose.clone()
+    # The right arm hangs along -x; a negative turn about the forward (z) axis raises it.
+    body_pose[1, model.body_joint_labels.index("upperarm01.R"), 2] = -1.4
+    body_pose[1, model.body_joint_labels.index("lowerarm01.R"), 2] = -0.6
+    params = params.replace(expression=expression, tongue=tongue, eye_pose=eye_pose, body_pose=body_pose)
+    with torch.no_grad():
+        output = model(params, landmark_sets=[joints])
+    faces = model.faces.numpy()
+    written = []
+    for frame, name in enumerate(("neutral", "expressive")):
+        path = out / f"{name}.ply"
+        trimesh.Trimesh(output.vertices[frame].numpy(), faces, process=False).export(path)
+        written.append(path)
+    params.save(out / "params.npz", labels=model.param_labels)
+    neutral = output.vertices[0]
+    summary = {
+        "vertices": model.num_vertices,
+        "faces": int(faces.shape[0]),
+        "bones": len(model.bone_labels),
+        "height_m": round(float(neutral[:, 1].max() - neutral[:, 1].min()), 4),
+        "parameter_groups": {name: list(shape) for name, shape in model.param_shapes.items()},
+        "body_joints_m": {label: [round(float(v), 4) for v in point]
+                          for label, point in zip(joints.labels, output.landmarks["body_joints"][0])},
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    typer.echo(f"model: {summary['vertices']} vertices, {summary['bones']} bones, "
+               f"height {summary['height_m']:.3f} m")
+    for name, shape in summary["parameter_groups"].items():
+        typer.echo(f"  {name:16s} {tuple(shape)}")
+    typer.echo("wrote " + ", ".join(str(p) for p in [*written, out / "params.npz", out / "summary.json"]))
+
+
+if __name__ == "__main__":
+    app()
