@@ -193,3 +193,14 @@ def test_split_by_trial_keeps_every_trial_on_one_side():
     np.testing.assert_array_equal(again[1], held_out)
     with pytest.raises(ValueError, match="held_out_fraction"):
         split_by_trial(trial_ids, held_out_fraction=1.0)
+
+
+def test_retargeting_onto_a_taller_body_scales_the_root(model):
+    motion = read_bvh(sample("07_01.bvh"))
+    tall = model.neutral_params(1)
+    tall.body_shape[model.phenotype_labels.index("height")] = 1.0
+    neutral_params, tall_params = retarget_bvh(model, motion), retarget_bvh(model, motion, body=tall)
+    torch.testing.assert_close(tall_params.body_shape, tall.body_shape)
+    assert model_and_source_directions(model, motion, tall_params).max() < 2.0
+    # Longer legs: the root travels proportionally higher and further.
+    assert (tall_params.transl[:, 1] > neutral_params.transl[:, 1] + 0.03).all()
