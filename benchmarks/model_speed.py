@@ -10,7 +10,7 @@ with every parameter requiring gradients:
   * HumanModel, landmarks only (the 22 benchmark body joints plus a 553-point set of the
     size and layout of MediaPipe Holistic's: 33 body, 478 head, 2 x 21 hand points, each on
     4 random vertices of that part).
-Reports the median over repeats, in milliseconds, and the ratios the foundation issue asks for.
+Reports the best of the repeats, in milliseconds, and the ratios the foundation issue asks for.
 """
 
 from __future__ import annotations
@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import statistics
 import time
 from pathlib import Path
 
@@ -48,14 +47,16 @@ def mediapipe_sized_set(model: HumanModel, seed: int = 0) -> LandmarkSet:
                        model.num_vertices)
 
 
-def median_ms(step, repeats: int) -> float:
+def best_ms(step, repeats: int) -> float:
+    """Best of ``repeats`` timings: as timeit advises, the minimum is the figure least disturbed
+    by other work on the machine (this 2-core machine is often shared)."""
     step()  # warm-up: kernel compilation, caches
     times = []
     for _ in range(repeats):
         start = time.perf_counter()
         step()
         times.append(time.perf_counter() - start)
-    return 1000 * statistics.median(times)
+    return 1000 * min(times)
 
 
 def raw_anny_step(anny_model, frames: int):
@@ -90,7 +91,7 @@ def holocap_step(model: HumanModel, frames: int, landmark_sets, vertices: bool):
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--frames", type=int, nargs="+", default=[1, 16, 100])
     arguments = parser.parse_args()
     torch.manual_seed(0)
@@ -103,9 +104,9 @@ def main() -> None:
           "landmarks only (ms) | full / landmarks |")
     print("|---:|---:|---:|---:|---:|---:|")
     for frames in arguments.frames:
-        raw = median_ms(raw_anny_step(raw_anny, frames), arguments.repeats)
-        full = median_ms(holocap_step(model, frames, landmark_sets, vertices=True), arguments.repeats)
-        sparse = median_ms(holocap_step(model, frames, landmark_sets, vertices=False), arguments.repeats)
+        raw = best_ms(raw_anny_step(raw_anny, frames), arguments.repeats)
+        full = best_ms(holocap_step(model, frames, landmark_sets, vertices=True), arguments.repeats)
+        sparse = best_ms(holocap_step(model, frames, landmark_sets, vertices=False), arguments.repeats)
         print(f"| {frames} | {raw:.1f} | {full:.1f} | {full / raw:.2f}x | {sparse:.1f} | {full / sparse:.1f}x |")
 
 
