@@ -11,7 +11,7 @@ which mesh point each observation constrains.
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +40,10 @@ class Observations:
         visible: (F, C, L) bool, False where the landmark was not detected.
         timestamps: (F, C) float64 seconds of each camera's frame (cameras may differ).
         detector: name and version of what produced them, for cache keys and reports.
+        world_pose: optional (F, C, W, 3) float32 3D body pose per frame and camera, in metres,
+            in the detector's own body-centred frame (MediaPipe: origin between the hips, axes
+            of the camera: x right, y down, z away), for initialisation; NaN where not seen.
+        world_pose_labels: (W,) names of the world-pose points (empty without a world pose).
     """
 
     camera_names: list[str]
@@ -49,6 +53,8 @@ class Observations:
     visible: np.ndarray
     timestamps: np.ndarray
     detector: str = "unknown"
+    world_pose: np.ndarray | None = None
+    world_pose_labels: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         self.mean = np.asarray(self.mean, dtype=np.float32)
@@ -75,6 +81,16 @@ class Observations:
             raise ObservationsError("field 'mean' holds NaN or infinite values at visible landmarks")
         if not (np.isfinite(self.sigma[seen]).all() and (self.sigma[seen] > 0).all()):
             raise ObservationsError("field 'sigma' must be finite and > 0 at visible landmarks")
+        self.world_pose_labels = [str(label) for label in self.world_pose_labels]
+        if self.world_pose is not None:
+            self.world_pose = np.asarray(self.world_pose, dtype=np.float32)
+            if (self.world_pose.ndim != 4 or self.world_pose.shape[:2] != (frames, cameras)
+                    or self.world_pose.shape[-1] != 3):
+                raise ObservationsError(f"field 'world_pose' must have shape ({frames}, {cameras}, W, 3), "
+                                        f"got {self.world_pose.shape}")
+            if len(self.world_pose_labels) != self.world_pose.shape[2]:
+                raise ObservationsError(f"field 'world_pose_labels' must hold {self.world_pose.shape[2]} names, "
+                                        f"got {len(self.world_pose_labels)}")
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -99,6 +115,8 @@ class Observations:
             "landmark_set_counts": np.array([count for _, count in self.landmark_sets], dtype=np.int64),
             "mean": self.mean, "sigma": self.sigma, "visible": self.visible, "timestamps": self.timestamps,
             "detector": np.array(self.detector),
+            **({} if self.world_pose is None else {
+                "world_pose": self.world_pose, "world_pose_labels": np.array(self.world_pose_labels)}),
         })
 
     @classmethod
@@ -113,6 +131,8 @@ class Observations:
             return cls(camera_names=list(arrays["camera_names"]),
                        landmark_sets=list(zip(arrays["landmark_set_names"], arrays["landmark_set_counts"])),
                        mean=arrays["mean"], sigma=arrays["sigma"], visible=arrays["visible"],
-                       timestamps=arrays["timestamps"], detector=str(arrays["detector"]))
+                       timestamps=arrays["timestamps"], detector=str(arrays["detector"]),
+                       world_pose=arrays.get("world_pose"),
+                       world_pose_labels=list(arrays.get("world_pose_labels", [])))
         except ObservationsError as error:
             raise ObservationsError(f"{path}: {error}") from error

@@ -1,0 +1,277 @@
+"""Running a detector over one or more cameras' recordings, with a resumable cache.
+
+``observe(inputs)`` opens every input first (so a bad path fails before any work), then runs one
+tracker per camera over its frames and returns ``Observations`` plus an ``ObserveReport``.
+
+Cache: raw detections (``FrameDetection`` fields) are written per camera in chunks of
+``CHUNK_FRAMES`` frames under ``<cache root>/observe/<key>/``, where the key hashes the input's
+content fingerprint (``holocap.io.source_fingerprint``), the detector's identifier (name, version,
+options) and the frame range. A re-run loads the chunks and skips detection; an interrupted run
+(Ctrl-C, crash, a truncated file) keeps every chunk written so far — the partial chunk in flight
+is written on the way out — and a re-run resumes after the last cached frame. σ is computed from
+the raw detections after loading, so a new σ model never invalidates the cache.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from holocap.io import InputError, TruncatedStreamWarning, open_source, source_fingerprint
+from holocap.npzfile import read_npz, write_npz_atomic
+from holocap.observe.detector import FrameDetection, LandmarkDetector
+from holocap.observe.observations import Observations
+from holocap.observe.sigma import SigmaModel, packaged_sigma_model
+from holocap.paths import cache_root
+
+CHUNK_FRAMES = 20
+CHUNK_FORMAT = "holocap.observe_chunk"
+CHUNK_VERSION = 1
+FIELDS = ("mean", "confidence", "visible", "region_scale", "world")
+
+
+@dataclass
+class CameraReport:
+    """What happened on one camera."""
+
+    name: str
+    path: str
+    frames_expected: int
+    frames_decoded: int = 0
+    frames_from_cache: int = 0
+    frames_with_body: int = 0
+    frames_with_face: int = 0
+    frames_with_left_hand: int = 0
+    frames_with_right_hand: int = 0
+    redetections: int = 0
+    detector_failures: int = 0
+    problems: list[str] = field(default_factory=list)
+
+
+@dataclass
+class ObserveReport:
+    cameras: list[CameraReport]
+    detection_seconds: float = 0.0
+    frames_detected: int = 0
+
+    def lines(self) -> list[str]:
+        out = []
+        for c in self.cameras:
+            out.append(f"{c.name}: {c.frames_decoded}/{c.frames_expected} frames decoded "
+                       f"({c.frames_from_cache} from cache); body seen in {c.frames_with_body}, "
+                       f"face {c.frames_with_face}, left hand {c.frames_with_left_hand}, "
+                       f"right hand {c.frames_with_right_hand}")
+            out.extend(f"  {c.name}: {problem}" for problem in c.problems)
+            if c.frames_decoded and not c.frames_with_body:
+                out.append(f"  {c.name}: no person was seen in any frame")
+        return out
+
+
+def _cache_key(fingerprint: str, detector: LandmarkDetector, start: int, stop: int | None, stride: int,
+               video: bool) -> str:
+    text = json.dumps([fingerprint, detector.identifier, start, stop, stride, video])
+    return hashlib.sha256(text.encode()).hexdigest()[:32]
+
+
+class _CameraCache:
+    """Chunks of raw detections for one camera, keyed by position in the frame range."""
+
+    def __init__(self, folder: Path | None) -> None:
+        self.folder = folder
+        if folder is not None:
+            folder.mkdir(parents=True, exist_ok=True)
+
+    def load(self) -> dict[int, tuple[int, float, FrameDetection]]:
+        """position → (frame index, timestamp, detection) for every cached frame."""
+        found: dict[int, tuple[int, float, FrameDetection]] = {}
+        if self.folder is None:
+            return found
+        for path in sorted(self.folder.glob("chunk_*.npz")):
+            try:
+                arrays = read_npz(path, CHUNK_FORMAT, CHUNK_VERSION, ValueError)
+            except ValueError:
+                path.unlink(missing_ok=True)  # a damaged chunk is recomputed
+                continue
+            for row, position in enumerate(arrays["position"]):
+                detection = FrameDetection(*(arrays[name][row] for name in FIELDS))
+                found[int(position)] = (int(arrays["frame_index"][row]), float(arrays["timestamp"][row]), detection)
+        return found
+
+    def write(self, rows: list[tuple[int, int, float, FrameDetection]]) -> None:
+        if self.folder is None or not rows:
+            return
+        arrays = {"format": np.array(CHUNK_FORMAT), "version": np.array(CHUNK_VERSION),
+                  "position": np.array([r[0] for r in rows], np.int64),
+                  "frame_index": np.array([r[1] for r in rows], np.int64),
+                  "timestamp": np.array([r[2] for r in rows], np.float64)}
+        for name in FIELDS:
+            arrays[name] = np.stack([getattr(r[3], name) for r in rows])
+        write_npz_atomic(self.folder / f"chunk_{rows[0][0]:07d}.npz", arrays)
+
+    def status(self) -> dict | None:
+        if self.folder is None or not (self.folder / "done.json").is_file():
+            return None
+        try:
+            return json.loads((self.folder / "done.json").read_text())
+        except (OSError, ValueError):
+            return None
+
+    def finish(self, status: dict) -> None:
+        if self.folder is not None:
+            temporary = self.folder / ".done.json.tmp"
+            temporary.write_text(json.dumps(status))
+            temporary.replace(self.folder / "done.json")
+
+
+def _unique_names(names: list[str]) -> list[str]:
+    out, seen = [], {}
+    for name in names:
+        seen[name] = seen.get(name, 0) + 1
+        out.append(name if seen[name] == 1 else f"{name}_{seen[name]}")
+    return out
+
+
+def observe(inputs, detector: LandmarkDetector | None = None, sigma_model: SigmaModel | None = None,
+            start: int = 0, stop: int | None = None, stride: int = 1, video: bool = True,
+            cache: bool = True, cache_dir: Path | None = None, progress: bool = False,
+            ) -> tuple[Observations, ObserveReport]:
+    """Detect landmarks in every input (one camera each) and return ``Observations``.
+
+    Args:
+        inputs: paths accepted by ``holocap.io.open_source`` (videos, image folders, images).
+        detector: defaults to ``MediaPipeHolistic()``.
+        sigma_model: defaults to the detector's packaged σ model.
+        start, stop, stride: the frame range of every input (as ``FrameSource.frames``).
+        video: track over frames (False: every frame is detected as an independent image).
+        cache: read and write the detection cache; ``cache_dir`` defaults to
+            ``<cache root>/observe``.
+        progress: show a progress bar with ETA on stderr.
+    Raises:
+        InputError: an input cannot be opened (before anything is computed).
+    Frames that are not decoded (a truncated video, a shorter camera) or where nothing is detected
+    are returned with ``visible = False``; the report says which and why.
+    """
+    import time
+
+    if detector is None:
+        from holocap.observe.mediapipe_holistic import MediaPipeHolistic
+
+        detector = MediaPipeHolistic()
+    if sigma_model is None:
+        sigma_model = packaged_sigma_model(detector.name, detector.landmark_sets)
+    if stride < 1 or start < 0 or (stop is not None and stop < 0):
+        raise ValueError(f"invalid frame range start={start}, stop={stop}, stride={stride}")
+    inputs = [Path(p) for p in inputs]
+    if not inputs:
+        raise ValueError("no inputs given")
+    sources = [open_source(path) for path in inputs]   # InputError before any work
+    names = _unique_names([source.name for source in sources])
+    expected = [len(range(start, min(source.frame_count, stop if stop is not None else source.frame_count), stride))
+                for source in sources]
+    root = (Path(cache_dir) if cache_dir is not None else cache_root() / "observe") if cache else None
+    caches = [_CameraCache(root / _cache_key(source_fingerprint(path), detector, start, stop, stride, video)
+                           if root is not None else None) for path in inputs]
+    cached = [c.load() for c in caches]
+    reports = [CameraReport(name, str(path), count) for name, path, count in zip(names, inputs, expected)]
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=sum(expected), unit="frame", desc="observe", dynamic_ncols=True)
+        bar.update(sum(min(len(c), e) for c, e in zip(cached, expected)))
+    report = ObserveReport(reports)
+    began = time.perf_counter()
+    try:
+        for source, cam_cache, found, camera in zip(sources, caches, cached, reports):
+            camera.frames_from_cache = len(found)
+            status = cam_cache.status()
+            if status is not None and status.get("complete"):
+                camera.problems.extend(status.get("problems", []))
+                continue
+            resume = 0
+            while resume in found:
+                resume += 1
+            if resume >= camera.frames_expected:
+                cam_cache.finish({"complete": True, "problems": []})
+                continue
+            if bar is not None:
+                bar.set_description(f"observe {camera.name}")
+            rows: list[tuple[int, int, float, FrameDetection]] = []
+            problems: list[str] = []
+            complete = False
+            tracker = detector.open_track(video=video)
+            try:
+                with warnings.catch_warnings(record=True) as caught:
+                    warnings.simplefilter("always", TruncatedStreamWarning)
+                    position = resume
+                    try:
+                        for frame in source.frames(start + resume * stride, stop, stride):
+                            try:
+                                detection = tracker(frame.image)
+                            except Exception as error:  # a backend failure on one frame is a "not seen" frame
+                                camera.detector_failures += 1
+                                if camera.detector_failures == 1:
+                                    problems.append(f"detector failed on frame {frame.index}: {error}")
+                                detection = detector.empty()
+                            found[position] = (frame.index, frame.timestamp, detection)
+                            rows.append((position, frame.index, frame.timestamp, detection))
+                            report.frames_detected += 1
+                            position += 1
+                            if len(rows) == CHUNK_FRAMES:
+                                cam_cache.write(rows)
+                                rows = []
+                            if bar is not None:
+                                bar.update(1)
+                        complete = True
+                    except InputError as error:
+                        problems.append(f"stopped at frame {start + position * stride}: {error.problem}")
+                    problems.extend(str(w.message) for w in caught if issubclass(w.category, TruncatedStreamWarning))
+            finally:
+                cam_cache.write(rows)
+                camera.redetections = getattr(tracker, "redetections", 0)
+                tracker.close()
+            camera.problems.extend(problems)
+            # A truncated file is complete once read to its end: re-runs should not retry it.
+            cam_cache.finish({"complete": complete, "problems": problems})
+    finally:
+        if bar is not None:
+            bar.close()
+        report.detection_seconds = time.perf_counter() - began
+    return _assemble(sources, names, cached, expected, start, stride, detector, sigma_model, reports), report
+
+
+def _assemble(sources, names, cached, expected, start, stride, detector, sigma_model, reports) -> Observations:
+    frames, cameras, landmarks = max(expected), len(sources), detector.num_landmarks
+    regions, world_points = len(detector.landmark_sets), len(detector.world_pose_labels)
+    mean = np.full((frames, cameras, landmarks, 2), np.nan, np.float32)
+    confidence = np.zeros((frames, cameras, landmarks), np.float32)
+    visible = np.zeros((frames, cameras, landmarks), bool)
+    scale = np.full((frames, cameras, regions), np.nan, np.float32)
+    world = np.full((frames, cameras, world_points, 3), np.nan, np.float32)
+    # Frames never decoded get the time they would have had.
+    timestamps = np.array([[(start + f * stride) / (source.fps or 30.0) for source in sources]
+                           for f in range(frames)], np.float64).reshape(frames, cameras)
+    for c, (found, camera) in enumerate(zip(cached, reports)):
+        for position, (_, timestamp, d) in found.items():
+            if position >= frames:
+                continue
+            mean[position, c], confidence[position, c], visible[position, c] = d.mean, d.confidence, d.visible
+            scale[position, c], world[position, c] = d.region_scale, d.world
+            timestamps[position, c] = timestamp
+        decoded = [p for p in found if p < frames]
+        camera.frames_decoded = len(decoded)
+        seen = np.isfinite(scale[:, c])
+        camera.frames_with_body, camera.frames_with_face = int(seen[:, 0].sum()), int(seen[:, 1].sum()) if regions > 1 else 0
+        if regions >= 4:
+            camera.frames_with_left_hand, camera.frames_with_right_hand = int(seen[:, 2].sum()), int(seen[:, 3].sum())
+    sigma = sigma_model(confidence, scale)
+    visible &= np.isfinite(sigma) & np.isfinite(mean).all(-1)
+    return Observations(camera_names=names, landmark_sets=detector.landmark_sets, mean=mean, sigma=sigma,
+                        visible=visible, timestamps=timestamps,
+                        detector=f"{detector.identifier}; sigma: {sigma_model.source}",
+                        world_pose=world if world_points else None, world_pose_labels=detector.world_pose_labels)
