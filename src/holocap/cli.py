@@ -74,5 +74,46 @@ def demo(out: Path = typer.Option(Path("out/demo"), help="Folder for the results
     typer.echo("wrote " + ", ".join(str(p) for p in [*written, out / "params.npz", out / "summary.json"]))
 
 
+@app.command()
+def observe(
+    inputs: list[Path] = typer.Argument(..., help="One video, image folder or image per camera."),
+    out: Path = typer.Option(..., "-o", "--out", help="Observations file to write (.npz)."),
+    start: int = typer.Option(0, min=0, help="First frame."),
+    stop: int = typer.Option(None, min=0, help="Stop before this frame (default: the end)."),
+    stride: int = typer.Option(1, min=1, help="Take every n-th frame."),
+    max_side: int = typer.Option(None, min=64, help="Downscale frames whose long side exceeds this."),
+    images: bool = typer.Option(False, "--images", help="Detect every frame independently (no tracking)."),
+    no_cache: bool = typer.Option(False, "--no-cache", help="Neither read nor write the detection cache."),
+    cache_dir: Path = typer.Option(None, help="Detection cache folder (default: <cache root>/observe)."),
+) -> None:
+    """Detect body, face and hand landmarks with σ in every frame of every camera (docs/OBSERVE.md).
+
+    Re-runs reuse the cache; an interrupted run resumes where it stopped.
+    """
+    from holocap.io import InputError
+    from holocap.observe import MediaPipeHolistic
+    from holocap.observe import observe as run_observe
+
+    try:
+        observations, report = run_observe(inputs, MediaPipeHolistic(max_side=max_side), start=start, stop=stop,
+                                           stride=stride, video=not images, cache=not no_cache,
+                                           cache_dir=cache_dir, progress=True)
+    except InputError as error:
+        typer.echo(f"error: {error}", err=True)
+        raise typer.Exit(1)
+    except KeyboardInterrupt:
+        typer.echo("interrupted: the frames detected so far are cached; run the same command again to resume",
+                   err=True)
+        raise typer.Exit(130)
+    for line in report.lines():
+        typer.echo(line)
+    observations.save(out)
+    frames, cameras, landmarks = observations.shape
+    rate = report.frames_detected / report.detection_seconds if report.frames_detected else float("nan")
+    typer.echo(f"wrote {out}: {frames} frames x {cameras} cameras x {landmarks} landmarks"
+               + (f" ({report.frames_detected} frames detected at {rate:.1f} frames/s)" if report.frames_detected else
+                  " (all from cache)"))
+
+
 if __name__ == "__main__":
     app()
