@@ -630,13 +630,14 @@ class HumanModel(torch.nn.Module):
             start += len(rows)
         used_t = torch.as_tensor(used)
         position = {int(v): i for i, v in enumerate(used)}
-        columns = np.vectorize(position.__getitem__)(np.concatenate([s.vertex_indices for s in landmark_sets]))
-        rows = np.repeat(np.arange(len(columns)), columns.shape[1])
-        combination = torch.sparse_coo_tensor(
-            torch.as_tensor(np.stack([rows, columns.ravel()])),
-            torch.as_tensor(np.concatenate([s.weights for s in landmark_sets]).ravel(), dtype=self.dtype),
-            size=(len(columns), len(used)), check_invariants=True).coalesce()
         bounds = np.cumsum([0] + [len(s) for s in landmark_sets])
+        rows = np.concatenate([np.repeat(np.arange(len(s)) + offset, s.vertex_indices.shape[1])
+                               for s, offset in zip(landmark_sets, bounds)])
+        columns = np.concatenate([np.vectorize(position.__getitem__)(s.vertex_indices).ravel() for s in landmark_sets])
+        combination = torch.sparse_coo_tensor(
+            torch.as_tensor(np.stack([rows, columns])),
+            torch.as_tensor(np.concatenate([s.weights.ravel() for s in landmark_sets]), dtype=self.dtype),
+            size=(int(bounds[-1]), len(used)), check_invariants=True).coalesce()
         subset = _LandmarkSubset(
             template=self.template_vertices[used_t], identity=self.identity_blendshapes[:, used_t],
             expression=self.expression_blendshapes[:, used_t], groups=groups, combination=combination,

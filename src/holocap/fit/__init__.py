@@ -1,0 +1,1 @@
+"""Fitting the HumanModel and cameras to observations: energies and the staged solver."""

@@ -1,0 +1,63 @@
+"""Data and regularisation energies of the fit (the paper's "Registration Details").
+
+Each energy is a small function of tensors with its shapes documented, so the solver can
+compose them per stage and tests can check them alone. Priors over shape, expression and
+pose live in ``holocap.prior``; the fitter takes them as callables.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from holocap.camera.projection import project_points
+
+# Points closer than this to a camera's plane are treated as not seen (their projection is
+# meaningless and its gradient explodes).
+MIN_DEPTH_M = 0.05
+
+
+def landmark_energy(points: torch.Tensor, K: torch.Tensor, R: torch.Tensor, t: torch.Tensor, dist: torch.Tensor,
+                    mean: torch.Tensor, sigma: torch.Tensor, visible: torch.Tensor,
+                    robust_scale: float | None = None) -> torch.Tensor:
+    """E_ldmks = Σ_{f,c,l} ‖π_c(p_fl) − μ_fcl‖² / (2 σ_fcl²) over visible landmarks.
+
+    With ``robust_scale`` s, each normalised squared residual r² is passed through the
+    Cauchy loss s² log(1 + r²/s²): equal to r² for small residuals, logarithmic for detector
+    outliers (a hand assigned to the wrong side, a face found in the background).
+
+    Args:
+        points: (F, L, 3) model landmarks in world coordinates.
+        K, R, t, dist: (C, 3, 3), (C, 3, 3), (C, 3), (C, 4) cameras.
+        mean: (F, C, L, 2) observed pixels; sigma: (F, C, L) pixels; visible: (F, C, L) bool.
+    Returns:
+        () energy.
+    """
+    projection = project_points(points[:, None], K, R, t, dist)  # (F, C, L, 2)
+    seen = visible & (projection.depth > MIN_DEPTH_M)
+    safe_sigma = torch.where(seen, sigma, torch.ones_like(sigma))
+    squared = ((projection.pixels - mean) ** 2).sum(-1) / safe_sigma ** 2
+    squared = torch.where(seen, squared, torch.zeros_like(squared))
+    if robust_scale is not None:
+        squared = robust_scale ** 2 * torch.log1p(squared / robust_scale ** 2)
+    return 0.5 * squared.sum()
+
+
+def temporal_energy(points: torch.Tensor) -> torch.Tensor:
+    """E_temp = Σ_f ‖p_f − p_{f−1}‖²: frame-to-frame motion of 3D points, against jitter.
+
+    The paper penalises the motion of projected points; holocap uses the 3D landmarks, which
+    does the same job without counting each motion once per camera.
+
+    Args:
+        points: (F, L, 3).
+    Returns:
+        () energy, 0 for a single frame.
+    """
+    if points.shape[0] < 2:
+        return points.new_zeros(())
+    return ((points[1:] - points[:-1]) ** 2).sum()
+
+
+def camera_drift_energy(centers: torch.Tensor, initial_centers: torch.Tensor) -> torch.Tensor:
+    """E_cam = ‖Q − Q_init‖²: camera centres (C, 3) held near their initial positions."""
+    return ((centers - initial_centers) ** 2).sum()

@@ -1,0 +1,213 @@
+"""The staged L-BFGS fit of HumanParams and cameras to observations (the paper's "Model Fitting").
+
+The whole sequence is fitted jointly: shape is shared by all frames, pose and expression
+are per frame, cameras are constant over the sequence. Stages choose which variables move:
+
+1. placement — global orientation and translation per frame (and camera extrinsics when
+   asked), from the initialisation;
+2. body — pose, shape, expression, gaze and tongue, with placement;
+3. cameras — extrinsics of every view but the reference one with several views, the focal
+   length with one.
+
+Bounded shape parameters are optimised through smooth maps onto their ranges (a sigmoid for
+phenotypes in [0, 1], tanh for local changes in [-1, 1]) so L-BFGS never steps outside the
+model's domain; expressions stay free and are held in [0, 1] by the expression prior's
+barrier, as in the paper.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import roma
+import torch
+
+from holocap.camera import Cameras
+from holocap.fit.energies import camera_drift_energy, landmark_energy, temporal_energy
+from holocap.model import HumanModel, HumanParams, LandmarkSet
+from holocap.model.human_model import NUM_PHENOTYPES
+from holocap.observe import Observations
+
+logger = logging.getLogger(__name__)
+
+# A prior maps the current parameters to a scalar energy (see holocap.prior).
+Prior = Callable[[HumanParams], torch.Tensor]
+
+BODY_VARIABLES = ("body_shape", "face_shape", "hand_shape", "expression", "tongue", "body_pose",
+                  "left_hand_pose", "right_hand_pose", "eye_pose")
+PLACEMENT_VARIABLES = ("global_orient", "transl")
+CAMERA_EXTRINSICS = ("camera_rotation", "camera_translation")
+CAMERA_FOCAL = ("camera_log_focal",)
+
+
+@dataclass
+class FitWeights:
+    """Weights of the energy terms (the landmark term has weight 1)."""
+
+    temporal: float = 1.0e3  # per m² of landmark motion between frames
+    camera_drift: float = 1.0e2  # per m² of camera-centre motion
+    priors: dict[str, float] = field(default_factory=lambda: {"pose": 1.0, "shape": 1.0, "expression": 1.0})
+    robust_scale: float | None = 3.0  # Cauchy scale on σ-normalised residuals; None for plain least squares
+
+
+@dataclass
+class Stage:
+    name: str
+    variables: tuple[str, ...]
+    iterations: int
+
+
+def default_stages(num_cameras: int, iterations: int = 30) -> list[Stage]:
+    """The paper's three stages; the third refines extrinsics with several views, focal with one."""
+    refine = CAMERA_EXTRINSICS if num_cameras > 1 else CAMERA_FOCAL
+    return [
+        Stage("placement", PLACEMENT_VARIABLES, iterations),
+        Stage("body", PLACEMENT_VARIABLES + BODY_VARIABLES, 2 * iterations),
+        Stage("cameras", refine + PLACEMENT_VARIABLES + BODY_VARIABLES, iterations),
+    ]
+
+
+@dataclass
+class StageReport:
+    name: str
+    seconds: float
+    energy_before: float
+    energy_after: float
+    terms: dict[str, float]
+
+
+class SequenceFit:
+    """Variables, energy and L-BFGS stages for one person over F frames and C cameras.
+
+    Args:
+        model: the HumanModel.
+        landmark_sets: model landmark sets, one per set of ``observations.landmark_sets``,
+            in the same order and with the same landmark counts.
+        observations: (F, C, L) detections.
+        cameras: initial cameras, in the order of ``observations.camera_names``.
+        initial: initial parameters (F frames).
+        priors: named prior energies (keys of ``FitWeights.priors``).
+        reference_camera: the view whose extrinsics stay fixed (it fixes the world's gauge).
+    """
+
+    def __init__(self, model: HumanModel, landmark_sets: Sequence[LandmarkSet], observations: Observations,
+                 cameras: Cameras, initial: HumanParams, priors: dict[str, Prior] | None = None,
+                 weights: FitWeights | None = None, reference_camera: int = 0) -> None:
+        self.model = model
+        self.landmark_sets = list(landmark_sets)
+        for landmark_set, (name, count) in zip(self.landmark_sets, observations.landmark_sets, strict=True):
+            if len(landmark_set) != count:
+                raise ValueError(f"landmark set '{landmark_set.name}' has {len(landmark_set)} points, "
+                                 f"the observations' set '{name}' has {count}")
+        if list(cameras.names) != list(observations.camera_names):
+            raise ValueError(f"cameras {cameras.names} do not match the observations' {observations.camera_names}")
+        dtype = model.dtype
+        self.mean = torch.as_tensor(observations.mean, dtype=dtype)
+        self.sigma = torch.as_tensor(observations.sigma, dtype=dtype)
+        self.visible = torch.as_tensor(observations.visible)
+        self.priors = priors or {}
+        self.weights = weights or FitWeights()
+        self.reference_camera = reference_camera
+        self.base_cameras = cameras.to(dtype=dtype)
+        self.initial_centers = self.base_cameras.centers.detach().clone()
+        count = len(cameras)
+        self.variables: dict[str, torch.Tensor] = {
+            "camera_rotation": torch.zeros(count, 3, dtype=dtype),
+            "camera_translation": torch.zeros(count, 3, dtype=dtype),
+            "camera_log_focal": torch.zeros(count, dtype=dtype),
+        }
+        self.variables.update(self._encode(initial))
+        for value in self.variables.values():
+            value.requires_grad_(True)
+
+    # ------------------------------------------------------------------ variables
+    @staticmethod
+    def _encode(params: HumanParams) -> dict[str, torch.Tensor]:
+        """Optimisation variables from parameters (inverse of the range maps)."""
+        tensors = {name: value.detach().clone() for name, value in params.tensors().items()}
+        body = tensors["body_shape"]
+        phenotypes = body[:NUM_PHENOTYPES].clamp(1e-4, 1 - 1e-4)
+        tensors["body_shape"] = torch.cat([torch.logit(phenotypes), torch.atanh(body[NUM_PHENOTYPES:].clamp(-0.999, 0.999))])
+        for name in ("face_shape", "hand_shape"):
+            tensors[name] = torch.atanh(tensors[name].clamp(-0.999, 0.999))
+        return tensors
+
+    def params(self) -> HumanParams:
+        """Current parameters (differentiable in the variables)."""
+        values = {name: self.variables[name] for name in HumanParams.__dataclass_fields__}
+        body = values["body_shape"]
+        values["body_shape"] = torch.cat([torch.sigmoid(body[:NUM_PHENOTYPES]), torch.tanh(body[NUM_PHENOTYPES:])])
+        values["face_shape"] = torch.tanh(values["face_shape"])
+        values["hand_shape"] = torch.tanh(values["hand_shape"])
+        return HumanParams(**values)
+
+    def camera_tensors(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Current K (C, 3, 3), R (C, 3, 3), t (C, 3)."""
+        base = self.base_cameras
+        R = roma.rotvec_to_rotmat(self.variables["camera_rotation"]) @ base.R
+        t = base.t + self.variables["camera_translation"]
+        # Focal refinement scales fx, fy (and skew); the principal point stays at the image centre.
+        focal_scale = torch.exp(self.variables["camera_log_focal"])[:, None, None]
+        K = torch.cat([torch.cat([base.K[:, :2, :2] * focal_scale, base.K[:, :2, 2:]], dim=2), base.K[:, 2:]], dim=1)
+        return K, R, t
+
+    def cameras(self) -> Cameras:
+        K, R, t = (value.detach() for value in self.camera_tensors())
+        base = self.base_cameras
+        return Cameras(names=list(base.names), K=K, dist=base.dist, R=R, t=t, image_size=base.image_size,
+                       time_offset=base.time_offset)
+
+    # --------------------------------------------------------------------- energy
+    def landmarks(self, params: HumanParams) -> torch.Tensor:
+        """(F, L, 3) model landmarks in the observations' order."""
+        output = self.model(params, landmark_sets=self.landmark_sets, vertices=False, validate=False)
+        return torch.cat([output.landmarks[s.name] for s in self.landmark_sets], dim=1)
+
+    def energy(self) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        params = self.params()
+        points = self.landmarks(params)
+        K, R, t = self.camera_tensors()
+        terms = {
+            "landmarks": landmark_energy(points, K, R, t, self.base_cameras.dist, self.mean, self.sigma, self.visible,
+                                         self.weights.robust_scale),
+            "temporal": self.weights.temporal * temporal_energy(points),
+            "camera_drift": self.weights.camera_drift * camera_drift_energy(-(R.transpose(1, 2) @ t[..., None])[..., 0],
+                                                                              self.initial_centers),
+        }
+        for name, prior in self.priors.items():
+            terms[name] = self.weights.priors.get(name, 1.0) * prior(params)
+        return sum(terms.values()), terms
+
+    # ---------------------------------------------------------------------- stages
+    def run_stage(self, stage: Stage) -> StageReport:
+        """Minimise the energy over ``stage.variables`` with L-BFGS (strong Wolfe line search)."""
+        active = [self.variables[name] for name in stage.variables]
+        frozen_gauge = self.reference_camera if any(name in CAMERA_EXTRINSICS for name in stage.variables) else None
+        optimizer = torch.optim.LBFGS(active, lr=1.0, max_iter=stage.iterations, history_size=20,
+                                      line_search_fn="strong_wolfe", tolerance_grad=1e-9, tolerance_change=1e-12)
+
+        def closure():
+            optimizer.zero_grad()
+            total, _ = self.energy()
+            total.backward()
+            if frozen_gauge is not None:  # the reference camera defines the world: it does not move
+                for name in CAMERA_EXTRINSICS:
+                    self.variables[name].grad[frozen_gauge] = 0.0
+            return total
+
+        start = time.perf_counter()
+        with torch.no_grad():
+            before = float(self.energy()[0])
+        optimizer.step(closure)
+        with torch.no_grad():
+            total, terms = self.energy()
+        report = StageReport(stage.name, time.perf_counter() - start, before, float(total),
+                             {name: float(value) for name, value in terms.items()})
+        logger.info("stage %s: energy %.4g -> %.4g in %.1f s", stage.name, before, report.energy_after, report.seconds)
+        return report
+
+    def run(self, stages: Sequence[Stage]) -> list[StageReport]:
+        return [self.run_stage(stage) for stage in stages]

@@ -1,0 +1,143 @@
+"""The staged fit recovers a known person and known cameras from exact synthetic projections."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import roma
+import torch
+
+from holocap.camera import Cameras, default_intrinsics
+from holocap.fit.energies import landmark_energy, temporal_energy
+from holocap.fit.solver import FitWeights, SequenceFit, Stage, default_stages
+from holocap.model import LandmarkSet
+from holocap.model.body_joints import body_joint_set
+from holocap.model.sampling import random_params
+from holocap.observe import Observations
+
+
+def look_at_cameras(centers: list[list[float]], target=(0.0, 0.0, 0.0), size=(640, 960)) -> Cameras:
+    """OpenCV cameras at ``centers`` looking at ``target`` with the world's y axis up in the image."""
+    rotations, translations = [], []
+    for center in centers:
+        center = torch.tensor(center, dtype=torch.float64)
+        forward = torch.tensor(target, dtype=torch.float64) - center
+        forward = forward / forward.norm()
+        right = torch.linalg.cross(forward, torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64))
+        right = right / right.norm()
+        down = torch.linalg.cross(forward, right)
+        rotation = torch.stack([right, down, forward])
+        rotations.append(rotation)
+        translations.append(-rotation @ center)
+    count = len(centers)
+    K = default_intrinsics(*size).expand(count, 3, 3).clone()
+    return Cameras(names=[f"cam{i}" for i in range(count)], K=K, dist=torch.zeros(count, 4, dtype=torch.float64),
+                   R=torch.stack(rotations), t=torch.stack(translations),
+                   image_size=torch.tensor([size] * count))
+
+
+def surface_set(model, count=80, seed=0) -> LandmarkSet:
+    rng = np.random.default_rng(seed)
+    indices = rng.choice(model.num_vertices, size=(count, 1), replace=False)
+    return LandmarkSet("surface", tuple(f"s{i}" for i in range(count)), indices, np.ones((count, 1)),
+                       model.num_vertices)
+
+
+def synthetic_observations(model, truth, cameras, landmark_sets, noise_px, generator) -> Observations:
+    with torch.no_grad():
+        output = model(truth, landmark_sets=landmark_sets, vertices=False)
+        points = torch.cat([output.landmarks[s.name] for s in landmark_sets], dim=1)
+        projection = cameras.to(dtype=points.dtype).project(points[:, None].expand(-1, len(cameras), -1, -1))
+    pixels = projection.pixels + noise_px * torch.randn(projection.pixels.shape, generator=generator)
+    frames, count = points.shape[0], len(cameras)
+    return Observations(camera_names=cameras.names, landmark_sets=[(s.name, len(s)) for s in landmark_sets],
+                        mean=pixels.numpy(), sigma=np.full(projection.depth.shape, max(noise_px, 0.5)),
+                        visible=np.ones(projection.depth.shape, dtype=bool),
+                        timestamps=np.tile(np.arange(frames)[:, None] / 30.0, (1, count)))
+
+
+def body_joint_error(model, estimate, truth) -> float:
+    joints = body_joint_set()
+    with torch.no_grad():
+        a = model(estimate, landmark_sets=[joints], vertices=False).landmarks["body_joints"]
+        b = model(truth, landmark_sets=[joints], vertices=False).landmarks["body_joints"]
+    return float((a - b).norm(dim=-1).mean())
+
+
+def small_pose_prior(params):
+    return 1e-2 * (params.body_pose.square().sum() + params.left_hand_pose.square().sum()
+                   + params.right_hand_pose.square().sum() + params.tongue.square().sum()
+                   + params.eye_pose.square().sum())
+
+
+def test_landmark_energy_is_zero_at_the_truth_and_ignores_invisible(model, generator):
+    cameras = look_at_cameras([[0.0, 0.3, 3.0], [2.5, 0.5, 1.5]])
+    truth = random_params(model, 2, generator, pose_std=0.1).replace(
+        transl=torch.zeros(2, 3), global_orient=torch.zeros(2, 3))
+    sets = [body_joint_set()]
+    observations = synthetic_observations(model, truth, cameras, sets, 0.0, generator)
+    K, R, t, dist = (getattr(cameras, name).float() for name in ("K", "R", "t", "dist"))
+    points = model(truth, landmark_sets=sets, vertices=False).landmarks["body_joints"]
+    mean, sigma = torch.as_tensor(observations.mean), torch.as_tensor(observations.sigma)
+    visible = torch.as_tensor(observations.visible)
+    assert landmark_energy(points, K, R, t, dist, mean, sigma, visible) < 1e-3
+    shifted = mean + 10.0
+    full = landmark_energy(points, K, R, t, dist, shifted, sigma, visible)
+    assert full == pytest.approx(0.5 * (10.0 * 2 ** 0.5 / 0.5) ** 2 * visible.sum().item(), rel=1e-3)
+    hidden = visible.clone()
+    hidden[:, 1] = False
+    assert landmark_energy(points, K, R, t, dist, shifted, sigma, hidden) == pytest.approx(full.item() / 2, rel=1e-3)
+    assert temporal_energy(points[:1]) == 0 and temporal_energy(points) > 0
+
+
+def test_multiview_fit_recovers_pose_and_shape(model, generator):
+    cameras = look_at_cameras([[0.0, 0.2, 3.0], [2.6, 0.4, 1.5], [-2.6, 0.3, 1.5]])
+    # Body pose and shape differ from the start; the groups this test does not fit are neutral.
+    neutral = model.neutral_params(2)
+    drawn = random_params(model, 2, generator, pose_std=0.12)
+    truth = neutral.replace(body_shape=drawn.body_shape, body_pose=drawn.body_pose,
+                            transl=torch.tensor([[0.0, 0.0, 0.0], [0.02, 0.0, 0.01]]),
+                            global_orient=torch.tensor([[0.0, 0.3, 0.0], [0.0, 0.32, 0.0]]))
+    sets = [body_joint_set(), surface_set(model)]
+    observations = synthetic_observations(model, truth, cameras, sets, 0.5, generator)
+    start = neutral.replace(
+        global_orient=truth.global_orient + 0.1, transl=truth.transl + torch.tensor([0.05, -0.03, 0.04]),
+        body_pose=truth.body_pose + 0.05 * torch.randn(truth.body_pose.shape, generator=generator))
+    fit = SequenceFit(model, sets, observations, cameras, start, priors={"pose": small_pose_prior},
+                      weights=FitWeights(temporal=0.0))
+    before = body_joint_error(model, start, truth)
+    reports = fit.run([Stage("placement", ("global_orient", "transl"), 20),
+                       Stage("body", ("global_orient", "transl", "body_pose", "body_shape"), 150)])
+    after = body_joint_error(model, fit.params(), truth)
+    assert reports[-1].energy_after < reports[0].energy_before
+    assert after < 0.25 * before and after < 0.015, (before, after)
+
+
+def test_single_view_focal_refinement_recovers_a_wrong_focal(model, generator):
+    truth_cameras = look_at_cameras([[0.6, 0.2, 1.8]])  # near enough for perspective to fix the focal
+    truth = model.neutral_params(1)
+    sets = [body_joint_set(), surface_set(model, 150)]
+    observations = synthetic_observations(model, truth, truth_cameras, sets, 0.0, generator)
+    wrong_K = truth_cameras.K.clone()
+    wrong_K[:, 0, 0] *= 1.1
+    wrong_K[:, 1, 1] *= 1.1
+    wrong = Cameras(names=truth_cameras.names, K=wrong_K,
+                    dist=truth_cameras.dist, R=truth_cameras.R, t=truth_cameras.t,
+                    image_size=truth_cameras.image_size)
+    fit = SequenceFit(model, sets, observations, wrong, truth, weights=FitWeights(temporal=0.0, camera_drift=0.0))
+    stages = default_stages(1, iterations=20)
+    fit.run([stages[0], Stage("cameras", ("camera_log_focal",) + stages[0].variables, 150)])
+    focal = float(fit.cameras().K[0, 0, 0])
+    assert focal == pytest.approx(float(truth_cameras.K[0, 0, 0]), rel=0.01)
+
+
+def test_mismatched_inputs_are_refused(model, generator):
+    cameras = look_at_cameras([[0.0, 0.2, 3.0]])
+    truth = model.neutral_params(1)
+    observations = synthetic_observations(model, truth, cameras, [body_joint_set()], 0.0, generator)
+    with pytest.raises(ValueError, match="has 80 points"):
+        SequenceFit(model, [surface_set(model)], observations, cameras, truth)
+    renamed = Cameras(names=["other"], K=cameras.K, dist=cameras.dist, R=cameras.R, t=cameras.t,
+                      image_size=cameras.image_size)
+    with pytest.raises(ValueError, match="do not match"):
+        SequenceFit(model, [body_joint_set()], observations, renamed, truth)
