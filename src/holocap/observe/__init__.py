@@ -5,7 +5,7 @@
 - ``MediaPipeHolistic``: the shipped backend (mediapipe_holistic.py; imports mediapipe lazily).
 - ``SigmaModel``: σ from confidence and region scale, fitting and calibration (sigma.py).
 - ``observe``: detector over videos with tracking, a resumable cache and a report (pipeline.py).
-- ``triangulate``, ``embed_landmarks``: multi-view triangulation and mesh embedding (embedding.py).
+- ``holocap.observe.embedding``: multi-view triangulation and mesh embedding (not imported here).
 See docs/OBSERVE.md.
 """
 

@@ -1,0 +1,100 @@
+"""Embedding detector landmarks on the HumanModel mesh, from multi-view renders with known cameras.
+
+The paper's own mapping method (its mesh → H36M joints), applied to every detector landmark:
+
+1. ``triangulate`` each landmark from the views that saw it (weighted linear DLT on undistorted
+   points, with the known cameras);
+2. ``embed_landmarks`` fits, across all frames (different bodies, poses, expressions), the ≤ 4
+   vertex convex combination of the ground-truth mesh that follows the triangulated point
+   (``holocap.model.embedding.fit_vertex_combination``), choosing among the vertices nearest to
+   it. The result is a ``LandmarkSet`` the fitter evaluates like any other.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from holocap.model import LandmarkSet
+from holocap.model.embedding import fit_vertex_combination
+
+
+def undistort_pixels(pixels: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """(N, 2) pixels → (N, 2) normalised camera coordinates (x/z, y/z), OpenCV's model."""
+    import cv2
+
+    points = np.ascontiguousarray(pixels, np.float64).reshape(-1, 1, 2)
+    return cv2.undistortPoints(points, np.asarray(K, np.float64), np.asarray(dist, np.float64)).reshape(-1, 2)
+
+
+def triangulate(pixels: np.ndarray, visible: np.ndarray, cameras, weights: np.ndarray | None = None,
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Linear (DLT) triangulation of N points seen by C calibrated cameras.
+
+    Args:
+        pixels: (C, N, 2) pixel positions.
+        visible: (C, N) bool; points seen by fewer than 2 cameras come back NaN.
+        cameras: ``holocap.camera.Cameras`` with C cameras.
+        weights: (C, N) per-observation weights (e.g. 1/σ); default 1.
+    Returns:
+        points (N, 3) world metres, and the count of views used (N,).
+    """
+    K = cameras.K.detach().cpu().numpy().astype(np.float64)
+    dist = cameras.dist.detach().cpu().numpy().astype(np.float64)
+    R = cameras.R.detach().cpu().numpy().astype(np.float64)
+    t = cameras.t.detach().cpu().numpy().astype(np.float64)
+    count, num_points = visible.shape
+    visible = np.asarray(visible, bool) & np.isfinite(pixels).all(-1)
+    weights = np.ones((count, num_points)) if weights is None else np.nan_to_num(np.asarray(weights, np.float64))
+    weights = np.where(visible, weights, 0.0)
+    rows = np.zeros((num_points, 2 * count, 4))
+    for c in range(count):
+        normal = undistort_pixels(np.nan_to_num(pixels[c]), K[c], dist[c])
+        P = np.concatenate([R[c], t[c][:, None]], axis=1)       # (3, 4)
+        rows[:, 2 * c] = weights[c][:, None] * (normal[:, :1] * P[2] - P[0])
+        rows[:, 2 * c + 1] = weights[c][:, None] * (normal[:, 1:] * P[2] - P[1])
+    _, _, vt = np.linalg.svd(rows)
+    homogeneous = vt[:, -1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        points = homogeneous[:, :3] / homogeneous[:, 3:]
+    views = visible.sum(0)
+    points[views < 2] = np.nan
+    return points, views
+
+
+def embed_landmarks(name: str, labels, vertices: np.ndarray, targets: np.ndarray, valid: np.ndarray,
+                    candidates: int = 32, min_samples: int = 3) -> tuple[LandmarkSet, np.ndarray]:
+    """Fit each target point as a ≤ 4-vertex convex combination of mesh vertices over S samples.
+
+    Args:
+        vertices: (S, V, 3) ground-truth mesh vertices of each sample (frame).
+        targets: (S, L, 3) the points to embed (e.g. triangulated detections).
+        valid: (S, L) bool, samples where the target is known.
+        candidates: how many vertices nearest to the target (mean distance over samples) to choose from.
+        min_samples: a landmark with fewer valid samples is embedded at its nearest vertex only.
+    Returns:
+        the ``LandmarkSet`` and (L,) median 3D residual per landmark over its valid samples (metres;
+        NaN where no sample was valid — those landmarks sit on vertex 0 with weight 1).
+    """
+    vertices = np.asarray(vertices, np.float64)
+    targets = np.asarray(targets, np.float64)
+    valid = np.asarray(valid, bool) & np.isfinite(targets).all(-1)
+    num_landmarks = targets.shape[1]
+    indices = np.zeros((num_landmarks, 4), np.int64)
+    weights = np.zeros((num_landmarks, 4))
+    weights[:, 0] = 1.0
+    residuals = np.full(num_landmarks, np.nan)
+    for l in range(num_landmarks):
+        use = valid[:, l]
+        if not use.any():
+            continue
+        verts, target = vertices[use], targets[use, l]
+        distance = np.linalg.norm(verts - target[:, None], axis=-1).mean(0)
+        if use.sum() < min_samples:
+            indices[l] = int(np.argmin(distance))
+        else:
+            pool = np.argsort(distance)[:candidates]
+            chosen, w, _ = fit_vertex_combination(verts, target, pool)
+            indices[l], weights[l] = chosen, w
+        fitted = (verts[:, indices[l]] * weights[l][None, :, None]).sum(1)
+        residuals[l] = float(np.median(np.linalg.norm(fitted - target, axis=-1)))
+    return LandmarkSet(name, tuple(labels), indices, weights, vertices.shape[1]), residuals
