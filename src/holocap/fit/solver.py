@@ -79,51 +79,22 @@ class StageReport:
     terms: dict[str, float]
 
 
-class SequenceFit:
-    """Variables, energy and L-BFGS stages for one person over F frames and C cameras.
+class ParamsOptimizer:
+    """HumanParams (and any extra tensors) as L-BFGS variables, minimised stage by stage.
 
-    Args:
-        model: the HumanModel.
-        landmark_sets: model landmark sets, one per set of ``observations.landmark_sets``,
-            in the same order and with the same landmark counts.
-        observations: (F, C, L) detections.
-        cameras: initial cameras, in the order of ``observations.camera_names``.
-        initial: initial parameters (F frames).
-        priors: named prior energies (keys of ``FitWeights.priors``).
-        reference_camera: the view whose extrinsics stay fixed (it fixes the world's gauge).
+    Subclasses define ``energy()``; stages name the variables that move.
     """
 
-    def __init__(self, model: HumanModel, landmark_sets: Sequence[LandmarkSet], observations: Observations,
-                 cameras: Cameras, initial: HumanParams, priors: dict[str, Prior] | None = None,
-                 weights: FitWeights | None = None, reference_camera: int = 0) -> None:
+    def __init__(self, model: HumanModel, initial: HumanParams, priors: dict[str, Prior] | None = None,
+                 weights: FitWeights | None = None, extra_variables: dict[str, torch.Tensor] | None = None) -> None:
         self.model = model
-        self.landmark_sets = list(landmark_sets)
-        for landmark_set, (name, count) in zip(self.landmark_sets, observations.landmark_sets, strict=True):
-            if len(landmark_set) != count:
-                raise ValueError(f"landmark set '{landmark_set.name}' has {len(landmark_set)} points, "
-                                 f"the observations' set '{name}' has {count}")
-        if list(cameras.names) != list(observations.camera_names):
-            raise ValueError(f"cameras {cameras.names} do not match the observations' {observations.camera_names}")
-        dtype = model.dtype
-        self.mean = torch.as_tensor(observations.mean, dtype=dtype)
-        self.sigma = torch.as_tensor(observations.sigma, dtype=dtype)
-        self.visible = torch.as_tensor(observations.visible)
         self.priors = priors or {}
         self.weights = weights or FitWeights()
-        self.reference_camera = reference_camera
-        self.base_cameras = cameras.to(dtype=dtype)
-        self.initial_centers = self.base_cameras.centers.detach().clone()
-        count = len(cameras)
-        self.variables: dict[str, torch.Tensor] = {
-            "camera_rotation": torch.zeros(count, 3, dtype=dtype),
-            "camera_translation": torch.zeros(count, 3, dtype=dtype),
-            "camera_log_focal": torch.zeros(count, dtype=dtype),
-        }
+        self.variables: dict[str, torch.Tensor] = dict(extra_variables or {})
         self.variables.update(self._encode(initial))
         for value in self.variables.values():
             value.requires_grad_(True)
 
-    # ------------------------------------------------------------------ variables
     @staticmethod
     def _encode(params: HumanParams) -> dict[str, torch.Tensor]:
         """Optimisation variables from parameters (inverse of the range maps)."""
@@ -143,6 +114,81 @@ class SequenceFit:
         values["face_shape"] = torch.tanh(values["face_shape"])
         values["hand_shape"] = torch.tanh(values["hand_shape"])
         return HumanParams(**values)
+
+    def prior_terms(self, params: HumanParams) -> dict[str, torch.Tensor]:
+        return {name: self.weights.priors.get(name, 1.0) * prior(params) for name, prior in self.priors.items()}
+
+    def energy(self) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        raise NotImplementedError
+
+    def _mask_gradients(self, stage: Stage) -> None:
+        """Zero the gradient of variables that must not move in ``stage`` (none by default)."""
+
+    def run_stage(self, stage: Stage) -> StageReport:
+        """Minimise the energy over ``stage.variables`` with L-BFGS (strong Wolfe line search)."""
+        active = [self.variables[name] for name in stage.variables]
+        optimizer = torch.optim.LBFGS(active, lr=1.0, max_iter=stage.iterations, history_size=20,
+                                      line_search_fn="strong_wolfe", tolerance_grad=1e-9, tolerance_change=1e-12)
+
+        def closure():
+            optimizer.zero_grad()
+            total, _ = self.energy()
+            total.backward()
+            self._mask_gradients(stage)
+            return total
+
+        start = time.perf_counter()
+        with torch.no_grad():
+            before = float(self.energy()[0])
+        optimizer.step(closure)
+        with torch.no_grad():
+            total, terms = self.energy()
+        report = StageReport(stage.name, time.perf_counter() - start, before, float(total),
+                             {name: float(value) for name, value in terms.items()})
+        logger.info("stage %s: energy %.4g -> %.4g in %.1f s", stage.name, before, report.energy_after, report.seconds)
+        return report
+
+    def run(self, stages: Sequence[Stage]) -> list[StageReport]:
+        return [self.run_stage(stage) for stage in stages]
+
+
+class SequenceFit(ParamsOptimizer):
+    """Variables, energy and L-BFGS stages for one person over F frames and C cameras.
+
+    Args:
+        model: the HumanModel.
+        landmark_sets: model landmark sets, one per set of ``observations.landmark_sets``,
+            in the same order and with the same landmark counts.
+        observations: (F, C, L) detections.
+        cameras: initial cameras, in the order of ``observations.camera_names``.
+        initial: initial parameters (F frames).
+        priors: named prior energies (keys of ``FitWeights.priors``).
+        reference_camera: the view whose extrinsics stay fixed (it fixes the world's gauge).
+    """
+
+    def __init__(self, model: HumanModel, landmark_sets: Sequence[LandmarkSet], observations: Observations,
+                 cameras: Cameras, initial: HumanParams, priors: dict[str, Prior] | None = None,
+                 weights: FitWeights | None = None, reference_camera: int = 0) -> None:
+        self.landmark_sets = list(landmark_sets)
+        for landmark_set, (name, count) in zip(self.landmark_sets, observations.landmark_sets, strict=True):
+            if len(landmark_set) != count:
+                raise ValueError(f"landmark set '{landmark_set.name}' has {len(landmark_set)} points, "
+                                 f"the observations' set '{name}' has {count}")
+        if list(cameras.names) != list(observations.camera_names):
+            raise ValueError(f"cameras {cameras.names} do not match the observations' {observations.camera_names}")
+        dtype = model.dtype
+        self.mean = torch.as_tensor(observations.mean, dtype=dtype)
+        self.sigma = torch.as_tensor(observations.sigma, dtype=dtype)
+        self.visible = torch.as_tensor(observations.visible)
+        self.reference_camera = reference_camera
+        self.base_cameras = cameras.to(dtype=dtype)
+        self.initial_centers = self.base_cameras.centers.detach().clone()
+        count = len(cameras)
+        super().__init__(model, initial, priors, weights, extra_variables={
+            "camera_rotation": torch.zeros(count, 3, dtype=dtype),
+            "camera_translation": torch.zeros(count, 3, dtype=dtype),
+            "camera_log_focal": torch.zeros(count, dtype=dtype),
+        })
 
     def camera_tensors(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Current K (C, 3, 3), R (C, 3, 3), t (C, 3)."""
@@ -177,37 +223,11 @@ class SequenceFit:
             "camera_drift": self.weights.camera_drift * camera_drift_energy(-(R.transpose(1, 2) @ t[..., None])[..., 0],
                                                                               self.initial_centers),
         }
-        for name, prior in self.priors.items():
-            terms[name] = self.weights.priors.get(name, 1.0) * prior(params)
+        terms.update(self.prior_terms(params))
         return sum(terms.values()), terms
 
-    # ---------------------------------------------------------------------- stages
-    def run_stage(self, stage: Stage) -> StageReport:
-        """Minimise the energy over ``stage.variables`` with L-BFGS (strong Wolfe line search)."""
-        active = [self.variables[name] for name in stage.variables]
-        frozen_gauge = self.reference_camera if any(name in CAMERA_EXTRINSICS for name in stage.variables) else None
-        optimizer = torch.optim.LBFGS(active, lr=1.0, max_iter=stage.iterations, history_size=20,
-                                      line_search_fn="strong_wolfe", tolerance_grad=1e-9, tolerance_change=1e-12)
-
-        def closure():
-            optimizer.zero_grad()
-            total, _ = self.energy()
-            total.backward()
-            if frozen_gauge is not None:  # the reference camera defines the world: it does not move
-                for name in CAMERA_EXTRINSICS:
-                    self.variables[name].grad[frozen_gauge] = 0.0
-            return total
-
-        start = time.perf_counter()
-        with torch.no_grad():
-            before = float(self.energy()[0])
-        optimizer.step(closure)
-        with torch.no_grad():
-            total, terms = self.energy()
-        report = StageReport(stage.name, time.perf_counter() - start, before, float(total),
-                             {name: float(value) for name, value in terms.items()})
-        logger.info("stage %s: energy %.4g -> %.4g in %.1f s", stage.name, before, report.energy_after, report.seconds)
-        return report
-
-    def run(self, stages: Sequence[Stage]) -> list[StageReport]:
-        return [self.run_stage(stage) for stage in stages]
+    def _mask_gradients(self, stage: Stage) -> None:
+        """The reference camera defines the world: its extrinsics never move."""
+        if any(name in CAMERA_EXTRINSICS for name in stage.variables):
+            for name in CAMERA_EXTRINSICS:
+                self.variables[name].grad[self.reference_camera] = 0.0

@@ -1,0 +1,164 @@
+"""Initialisation: body pose from a 3D pose by inverse kinematics, placement and cameras by PnP.
+
+The paper's "No DNN init" ablation shows the fit needs a good start. holocap starts from the
+detector's 3D body pose (MediaPipe's world landmarks, metric, hip-centred): inverse kinematics
+on the HumanModel gives pose and proportions; PnP of the posed model's landmarks against each
+view's 2D detections then places the body in every view, frame by frame. With several views,
+each frame gives every camera's pose relative to the reference camera; robust averaging over
+frames (rotations on SO(3), translations by median) gives one rig — the whole body is used, not
+only the head, so blurred or small faces still work.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import roma
+import torch
+
+from holocap.camera import PnPError, average_relative_rotations, relative_rotations, solve_pnp
+from holocap.fit.solver import FitWeights, ParamsOptimizer, Stage
+from holocap.model import HumanModel, HumanParams, LandmarkSet
+
+logger = logging.getLogger(__name__)
+
+MIN_PNP_LANDMARKS = 6
+
+
+class PointFit(ParamsOptimizer):
+    """Inverse kinematics: parameters whose landmarks best match 3D target points.
+
+    Targets are compared after removing each frame's mean over visible points when
+    ``centred`` (a hip-centred detector pose has no meaningful absolute position).
+
+    Args:
+        landmark_set: the model points that correspond to the targets, (L,).
+        targets: (F, L, 3) metres, in the model's world axes.
+        weights: (F, L) confidence of each target (0 = ignore).
+    """
+
+    def __init__(self, model: HumanModel, landmark_set: LandmarkSet, targets: torch.Tensor, weights: torch.Tensor,
+                 initial: HumanParams, priors=None, fit_weights: FitWeights | None = None, centred: bool = True) -> None:
+        super().__init__(model, initial, priors, fit_weights)
+        self.landmark_set = landmark_set
+        self.targets = targets.to(model.dtype)
+        self.target_weights = weights.to(model.dtype)
+        self.centred = centred
+
+    def _centre(self, points: torch.Tensor) -> torch.Tensor:
+        if not self.centred:
+            return points
+        total = self.target_weights.sum(dim=1, keepdim=True).clamp(min=1e-9)
+        mean = (points * self.target_weights[..., None]).sum(dim=1, keepdim=True) / total[..., None]
+        return points - mean
+
+    def energy(self):
+        params = self.params()
+        points = self.model(params, landmark_sets=[self.landmark_set], vertices=False,
+                            validate=False).landmarks[self.landmark_set.name]
+        residual = self._centre(points) - self._centre(self.targets)
+        terms = {"points": (self.target_weights * (residual ** 2).sum(-1)).sum() * 1e4}  # per cm²
+        terms.update(self.prior_terms(params))
+        return sum(terms.values()), terms
+
+
+def pose_from_3d_points(model: HumanModel, landmark_set: LandmarkSet, targets: torch.Tensor, weights: torch.Tensor,
+                        initial: HumanParams, priors=None, iterations: int = 40) -> HumanParams:
+    """Body pose, orientation and proportions from a hip-centred 3D pose (inverse kinematics).
+
+    Args:
+        targets: (F, L, 3) points matching ``landmark_set``, model world axes (y up), metres.
+        weights: (F, L) per-point confidence.
+    Returns:
+        parameters with body pose, global orientation and body shape fitted (translation is
+        left for PnP).
+    """
+    fit = PointFit(model, landmark_set, targets, weights, initial, priors)
+    fit.run([Stage("orientation", ("global_orient",), iterations),
+             Stage("pose", ("global_orient", "body_pose", "body_shape"), 2 * iterations)])
+    return fit.params().map(lambda t: t.detach())
+
+
+@dataclass
+class ViewPoses:
+    """Per-frame pose of the model's body frame in one camera: x_cam = R x_body + t.
+
+    R: (F, 3, 3); t: (F, 3); ok: (F,) bool where PnP found a pose.
+    """
+
+    R: np.ndarray
+    t: np.ndarray
+    ok: np.ndarray
+
+
+def body_poses_in_view(body_points: np.ndarray, pixels: np.ndarray, visible: np.ndarray, K: np.ndarray,
+                       dist: np.ndarray | None = None, reprojection_error_px: float = 8.0) -> ViewPoses:
+    """PnP of the posed model against one view's detections, frame by frame.
+
+    Args:
+        body_points: (F, L, 3) model landmarks in the body frame (global orientation and
+            translation zero), metres.
+        pixels: (F, L, 2) detections; visible: (F, L) bool.
+        K: (3, 3); dist: (4,) or None.
+    """
+    frames = body_points.shape[0]
+    rotations = np.tile(np.eye(3), (frames, 1, 1))
+    translations = np.zeros((frames, 3))
+    ok = np.zeros(frames, dtype=bool)
+    for frame in range(frames):
+        seen = visible[frame]
+        if seen.sum() < MIN_PNP_LANDMARKS:
+            continue
+        try:
+            result = solve_pnp(body_points[frame, seen], pixels[frame, seen], K, dist,
+                               reprojection_error_px=reprojection_error_px)
+        except PnPError as error:
+            logger.debug("frame %d: no PnP pose (%s)", frame, error)
+            continue
+        rotations[frame], translations[frame], ok[frame] = np.asarray(result.R), np.asarray(result.t), True
+    return ViewPoses(rotations, translations, ok)
+
+
+def rig_from_view_poses(views: list[ViewPoses], reference: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One extrinsic per camera, relative to the reference camera, from per-frame body poses.
+
+    For a frame seen by camera c and the reference r, camera c's pose relative to r is
+    R_cr = R_c R_rᵀ, t_cr = t_c − R_cr t_r. Rotations are averaged robustly on SO(3), then
+    translations by their per-axis median under the averaged rotation.
+
+    Returns:
+        R (C, 3, 3), t (C, 3) mapping reference-camera coordinates to each camera, and the
+        number of frames supporting each (C,) (0: the camera never saw the body with the reference).
+    """
+    R_all = np.stack([view.R for view in views], axis=1)  # (F, C, 3, 3)
+    t_all = np.stack([view.t for view in views], axis=1)  # (F, C, 3)
+    ok = np.stack([view.ok for view in views], axis=1)  # (F, C)
+    valid = ok & ok[:, [reference]]
+    relative = relative_rotations(torch.as_tensor(R_all), reference=reference).numpy()
+    support = valid.sum(axis=0)
+    rotations = np.tile(np.eye(3), (len(views), 1, 1))
+    translations = np.zeros((len(views), 3))
+    usable = support > 0
+    if usable.any():
+        averaged = average_relative_rotations(torch.as_tensor(relative[:, usable]), torch.as_tensor(valid[:, usable]))
+        rotations[usable] = np.asarray(averaged)
+    for camera in np.flatnonzero(usable):
+        frames = valid[:, camera]
+        candidates = t_all[frames, camera] - np.einsum("ij,fj->fi", rotations[camera], t_all[frames, reference])
+        translations[camera] = np.median(candidates, axis=0)
+    return rotations, translations, support
+
+
+def placement_from_view_poses(view: ViewPoses) -> tuple[torch.Tensor, torch.Tensor]:
+    """global_orient (F, 3) and transl (F, 3) placing the body in the reference camera's frame.
+
+    Frames without a pose take the nearest frame's placement (fill-in for the fit to refine).
+    """
+    ok = np.flatnonzero(view.ok)
+    if len(ok) == 0:
+        raise ValueError("no frame gives a body pose in the reference view")
+    nearest = ok[np.abs(np.arange(len(view.ok))[:, None] - ok[None]).argmin(axis=1)]
+    rotations = torch.as_tensor(view.R[nearest])
+    return roma.rotmat_to_rotvec(rotations).float(), torch.as_tensor(view.t[nearest]).float()
