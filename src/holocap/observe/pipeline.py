@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import queue
+import threading
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -50,6 +52,8 @@ class CameraReport:
     frames_with_right_hand: int = 0
     redetections: int = 0
     detector_failures: int = 0
+    detection_seconds: float = 0.0
+    frames_detected: int = 0
     problems: list[str] = field(default_factory=list)
 
 
@@ -126,6 +130,48 @@ class _CameraCache:
             temporary = self.folder / ".done.json.tmp"
             temporary.write_text(json.dumps(status))
             temporary.replace(self.folder / "done.json")
+
+
+def _prefetch(frames, depth: int = 4):
+    """Decode ahead in a thread (OpenCV releases the GIL) while the detector runs.
+
+    Exceptions of the reader (e.g. ``InputError``) are re-raised in the caller; stopping early
+    (the caller breaks or is interrupted) stops the reader.
+    """
+    done = object()
+    slots: queue.Queue = queue.Queue(maxsize=depth)
+    stop = threading.Event()
+
+    def read():
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", TruncatedStreamWarning)  # reported via source.ended_early
+                for frame in frames:
+                    while not stop.is_set():
+                        try:
+                            slots.put(frame, timeout=0.1)
+                            break
+                        except queue.Full:
+                            continue
+                    if stop.is_set():
+                        return
+            slots.put(done)
+        except BaseException as error:  # handed to the consumer
+            slots.put(error)
+
+    thread = threading.Thread(target=read, daemon=True)
+    thread.start()
+    try:
+        while True:
+            item = slots.get()
+            if item is done:
+                return
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+    finally:
+        stop.set()
+        thread.join(timeout=5)
 
 
 def _unique_names(names: list[str]) -> list[str]:
@@ -205,35 +251,39 @@ def observe(inputs, detector: LandmarkDetector | None = None, sigma_model: Sigma
             problems: list[str] = []
             complete = False
             tracker = detector.open_track(video=video)
+            camera_began = time.perf_counter()
             try:
-                with warnings.catch_warnings(record=True) as caught:
-                    warnings.simplefilter("always", TruncatedStreamWarning)
-                    position = resume
-                    try:
-                        for frame in source.frames(start + resume * stride, stop, stride):
-                            try:
-                                detection = tracker(frame.image)
-                            except Exception as error:  # a backend failure on one frame is a "not seen" frame
-                                camera.detector_failures += 1
-                                if camera.detector_failures == 1:
-                                    problems.append(f"detector failed on frame {frame.index}: {error}")
-                                detection = detector.empty()
-                            found[position] = (frame.index, frame.timestamp, detection)
-                            rows.append((position, frame.index, frame.timestamp, detection))
-                            report.frames_detected += 1
-                            position += 1
-                            if len(rows) == CHUNK_FRAMES:
-                                cam_cache.write(rows)
-                                rows = []
-                            if bar is not None:
-                                bar.update(1)
-                        complete = True
-                    except InputError as error:
-                        problems.append(f"stopped at frame {start + position * stride}: {error.problem}")
-                    problems.extend(str(w.message) for w in caught if issubclass(w.category, TruncatedStreamWarning))
+                position = resume
+                try:
+                    for frame in _prefetch(source.frames(start + resume * stride, stop, stride)):
+                        try:
+                            detection = tracker(frame.image)
+                        except Exception as error:  # a backend failure on one frame is a "not seen" frame
+                            camera.detector_failures += 1
+                            if camera.detector_failures == 1:
+                                problems.append(f"detector failed on frame {frame.index}: {error}")
+                            detection = detector.empty()
+                        found[position] = (frame.index, frame.timestamp, detection)
+                        rows.append((position, frame.index, frame.timestamp, detection))
+                        report.frames_detected += 1
+                        camera.frames_detected += 1
+                        position += 1
+                        if len(rows) == CHUNK_FRAMES:
+                            cam_cache.write(rows)
+                            rows = []
+                        if bar is not None:
+                            bar.update(1)
+                    complete = True
+                    if getattr(source, "ended_early", False):
+                        problems.append(f"the video stream ended after {start + position * stride} of "
+                                        f"{source.frame_count} declared frames (truncated or corrupt file); "
+                                        f"the later frames are marked not seen")
+                except InputError as error:
+                    problems.append(f"stopped at frame {start + position * stride}: {error.problem}")
             finally:
                 cam_cache.write(rows)
                 camera.redetections = getattr(tracker, "redetections", 0)
+                camera.detection_seconds = time.perf_counter() - camera_began
                 tracker.close()
             camera.problems.extend(problems)
             # A truncated file is complete once read to its end: re-runs should not retry it.

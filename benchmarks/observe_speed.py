@@ -1,0 +1,93 @@
+"""Throughput of `observe` (MediaPipe Holistic: body + face + hands) on the Pose2Sim demo, and
+whether feeding full-resolution frames (face and hand crops cut at full resolution) beats
+downscaled frames, judged by cross-view consistency with the Qualisys calibration.
+
+    .venv/bin/python benchmarks/observe_speed.py [--frames 100] [--max-sides none,960] [--save DIR]
+
+For each path: frames per second per view, end to end (decode + detect, no cache), and the
+decode-only rate; then, per landmark group, the leave-one-view-out reprojection error: each
+detection is compared with the projection of the point triangulated from the *other* views
+(median pixels, and as a fraction of the region's size).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from holocap.camera import load_qualisys_calibration
+from holocap.io import open_source
+from holocap.observe import MediaPipeHolistic, observe
+from holocap.observe.embedding import triangulate
+
+DEMO = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "pose2sim_demo"
+NAMES = ["cam01", "cam02", "cam03", "cam04"]
+
+
+def leave_one_out(observations, cameras) -> np.ndarray:
+    """(F, C, L, 2) detection − projection of the point triangulated from the other views (NaN if unknown)."""
+    frames, count, landmarks = observations.shape
+    error = np.full((frames, count, landmarks, 2), np.nan)
+    weights = np.where(observations.visible, 1.0 / np.maximum(observations.sigma, 1e-3), 0.0)
+    for c in range(count):
+        others = [o for o in range(count) if o != c]
+        sub = cameras.select(others)
+        for f in range(frames):
+            points, views = triangulate(observations.mean[f, others], observations.visible[f, others], sub,
+                                        weights[f, others])
+            good = np.isfinite(points).all(-1) & observations.visible[f, c]
+            if not good.any():
+                continue
+            projected = cameras.select([c]).project(torch.as_tensor(points[good])[None]).pixels[0].numpy()
+            error[f, c, good] = observations.mean[f, c, good] - projected
+    return error
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--frames", type=int, default=100)
+    parser.add_argument("--max-sides", default="none,960")
+    parser.add_argument("--save", type=Path, default=None, help="write each path's Observations here")
+    args = parser.parse_args()
+    videos = [DEMO / "videos" / f"{n}.mp4" for n in NAMES]
+    cameras = load_qualisys_calibration(DEMO / "Calib.qca.txt")
+    cameras = cameras.select([cameras.names.index(n) for n in NAMES])
+    began = time.perf_counter()
+    decoded = sum(1 for v in videos for _ in open_source(v).frames(stop=args.frames))
+    decode_rate = decoded / (time.perf_counter() - began)
+    print(f"decode only: {decode_rate:.1f} frames/s ({decoded} frames)")
+    results = {"decode_fps": decode_rate}
+    for text in args.max_sides.split(","):
+        max_side = None if text == "none" else int(text)
+        detector = MediaPipeHolistic(max_side=max_side)
+        observations, report = observe(videos, detector, stop=args.frames, cache=False)
+        rates = {c.name: c.frames_detected / c.detection_seconds for c in report.cameras}
+        total = report.frames_detected / report.detection_seconds
+        error = leave_one_out(observations, cameras)
+        line = {"fps_per_view": rates, "fps_overall": total}
+        for name, _ in observations.landmark_sets:
+            part = observations.set_slice(name)
+            e = np.linalg.norm(error[:, :, part], axis=-1)
+            seen = observations.visible[:, :, part]
+            line[name] = {"detected": int(seen.sum()), "checked": int(np.isfinite(e).sum()),
+                          "median_px": float(np.nanmedian(e)) if np.isfinite(e).any() else None}
+        line["seen"] = [(c.name, c.frames_with_body, c.frames_with_face, c.frames_with_left_hand,
+                         c.frames_with_right_hand) for c in report.cameras]
+        results[str(max_side)] = line
+        print(f"max_side={max_side}: {total:.1f} frames/s overall;",
+              ", ".join(f"{k} {v:.1f}" for k, v in rates.items()))
+        print("  " + json.dumps({k: v for k, v in line.items() if k.startswith("mediapipe") or k == "seen"}))
+        if args.save is not None:
+            args.save.mkdir(parents=True, exist_ok=True)
+            observations.save(args.save / f"demo_max_side_{max_side}.npz")
+            np.save(args.save / f"demo_max_side_{max_side}_loo_error.npy", error)
+    print(json.dumps(results, indent=1))
+
+
+if __name__ == "__main__":
+    main()

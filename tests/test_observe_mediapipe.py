@@ -1,0 +1,63 @@
+"""The MediaPipe Holistic backend on a few frames of the real demo, and its handedness rule."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import shared_path
+from holocap.observe import MediaPipeHolistic, observe
+from holocap.observe.mediapipe_holistic import BODY, LEFT_HAND, RIGHT_HAND, set_labels
+
+
+def test_handedness_follows_the_body_wrists_not_the_image_labels():
+    body = np.zeros((33, 2), np.float32)
+    body[15] = (100, 500)   # subject's left wrist
+    body[16] = (300, 500)   # subject's right wrist
+    near_right = np.full((21, 2), 305, np.float32)
+    near_left = np.full((21, 2), 95, np.float32)
+    near_left[:, 1] = 505
+    near_right[:, 1] = 495
+    assert MediaPipeHolistic.resolve_handedness(body, [near_right]) == ["right"]
+    assert MediaPipeHolistic.resolve_handedness(body, [near_right, near_left]) == ["right", "left"]
+    assert MediaPipeHolistic.resolve_handedness(body, [near_left, near_right]) == ["left", "right"]
+
+
+def test_labels_match_the_sets():
+    for name, count in MediaPipeHolistic.landmark_sets:
+        assert len(set_labels(name)) == count
+
+
+def test_demo_frames_are_detected_and_consistent_across_views(tmp_path):
+    videos = shared_path("data", "pose2sim_demo", "videos")
+    calibration = shared_path("data", "pose2sim_demo", "Calib.qca.txt")
+    from holocap.camera import load_qualisys_calibration
+    from holocap.observe.embedding import triangulate
+
+    names = ["cam01", "cam02", "cam03", "cam04"]
+    observations, report = observe([videos / f"{n}.mp4" for n in names], MediaPipeHolistic(), stop=3,
+                                   cache_dir=tmp_path / "cache")
+    assert observations.shape == (3, 4, 553)
+    assert observations.world_pose.shape == (3, 4, 33, 3)
+    assert all(c.frames_with_body == 3 for c in report.cameras)
+    # Body landmarks triangulated from the four calibrated views reproject within a few pixels.
+    cameras = load_qualisys_calibration(calibration)
+    cameras = cameras.select([cameras.names.index(n) for n in names])
+    frame = 2
+    core = [11, 12, 23, 24, 13, 14, 25, 26]    # shoulders, hips, elbows, knees
+    pixels = observations.mean[frame][:, core]
+    seen = observations.visible[frame][:, core]
+    points, views = triangulate(pixels, seen, cameras)
+    assert (views >= 3).all()
+    projected = cameras.project(torch.as_tensor(points)[None].expand(4, -1, -1)).pixels.numpy()
+    error = np.linalg.norm(projected - pixels, axis=-1)[seen]
+    assert np.median(error) < 25.0, error   # ~1 % of the 1920 px frame height
+    # The two hands are resolved to the subject's sides: each hand's wrist is near that body wrist.
+    for c in range(4):
+        for hand, wrist in ((LEFT_HAND, 15), (RIGHT_HAND, 16)):
+            if observations.visible[frame, c, hand].any():
+                gap = np.linalg.norm(observations.mean[frame, c, hand][0] - observations.mean[frame, c, BODY][wrist])
+                other = np.linalg.norm(observations.mean[frame, c, hand][0]
+                                       - observations.mean[frame, c, BODY][31 - wrist])
+                assert gap < other
