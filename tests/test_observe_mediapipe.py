@@ -61,3 +61,22 @@ def test_demo_frames_are_detected_and_consistent_across_views(tmp_path):
                 other = np.linalg.norm(observations.mean[frame, c, hand][0]
                                        - observations.mean[frame, c, BODY][31 - wrist])
                 assert gap < other
+
+
+def test_a_left_right_flip_between_frames_is_detected_and_undone():
+    from holocap.observe.mediapipe_holistic import BODY_MIRROR, is_side_flip, swap_sides
+
+    rng = np.random.default_rng(0)
+    detector = MediaPipeHolistic()
+    previous = detector.empty()
+    previous.mean[:33] = rng.uniform(0, 1000, (33, 2))
+    previous.mean[LEFT_HAND] = 1.0
+    previous.region_scale[:] = (900, np.nan, 50, np.nan)
+    moved = previous.mean[BODY] + rng.normal(0, 3, (33, 2))
+    assert not is_side_flip(previous.mean[BODY], moved)
+    flipped = swap_sides(previous)
+    assert is_side_flip(previous.mean[BODY], flipped.mean[BODY])
+    assert flipped.region_scale[3] == 50 and np.isnan(flipped.region_scale[2])
+    np.testing.assert_array_equal(flipped.mean[RIGHT_HAND], previous.mean[LEFT_HAND])
+    np.testing.assert_array_equal(swap_sides(flipped).mean, previous.mean)
+    np.testing.assert_array_equal(flipped.mean[15], previous.mean[16])

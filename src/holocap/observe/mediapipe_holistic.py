@@ -16,6 +16,12 @@ downloaded at run time), so it is the only one accepted.
 - **Handedness**: Holistic crops hands from the body's wrists; each detected hand is assigned
   to the subject's left or right by the distance of its wrist to the body's left and right wrist
   landmarks (the assignment with the smaller total distance when both are seen).
+- **Left/right flips**: MediaPipe's body model sometimes exchanges the subject's left and right
+  limbs from one frame to the next (seen on the demo's cam02 when the subject turns). In video
+  mode, a frame whose limbs match the previous frame far better with left and right exchanged
+  (``FLIP_RATIO``) gets its body pairs, world pose and hands swapped back. This keeps a track
+  consistent with its first frame; a view labelled mirror-wrong from its first frame needs the
+  multi-view fit to notice.
 - **Confidence**: body landmarks carry MediaPipe's visibility. Face and hand landmarks carry
   none, so they get the mean visibility of the body landmarks of that region (face: nose, eyes,
   ears, mouth; hand: wrist, pinky, index, thumb of that side).
@@ -45,6 +51,16 @@ FACE_BODY_POINTS = list(range(11))          # nose, eyes, ears, mouth
 LEFT_HAND_BODY_POINTS = [15, 17, 19, 21]    # wrist, pinky, index, thumb
 RIGHT_HAND_BODY_POINTS = [16, 18, 20, 22]
 LEFT_WRIST, RIGHT_WRIST = 15, 16
+# Left/right pairs of the body (MediaPipe indices); the permutation swaps them.
+BODY_PAIRS = ((1, 4), (2, 5), (3, 6), (7, 8), (9, 10), (11, 12), (13, 14), (15, 16), (17, 18), (19, 20), (21, 22),
+              (23, 24), (25, 26), (27, 28), (29, 30), (31, 32))
+LIMB_PAIRS = [pair for pair in BODY_PAIRS if pair[0] >= 11]
+BODY_MIRROR = np.arange(33)
+for _a, _b in BODY_PAIRS:
+    BODY_MIRROR[_a], BODY_MIRROR[_b] = _b, _a
+# A frame whose limbs match the previous frame's with left and right exchanged this much better
+# (crossed cost < FLIP_RATIO × straight cost) is a left/right flip of the detector, undone.
+FLIP_RATIO = 0.5
 # Body landmarks whose visibility is below this are reported as not seen.
 MIN_VISIBILITY = 0.1
 
@@ -153,6 +169,22 @@ class MediaPipeHolistic(LandmarkDetector):
         return []
 
 
+def swap_sides(detection: FrameDetection) -> FrameDetection:
+    """The same detection with the subject's left and right exchanged (body pairs, world pose, hands)."""
+    order = np.concatenate([BODY_MIRROR, np.arange(FACE.start, FACE.stop), np.arange(RIGHT_HAND.start, RIGHT_HAND.stop),
+                            np.arange(LEFT_HAND.start, LEFT_HAND.stop)])
+    return FrameDetection(detection.mean[order], detection.confidence[order], detection.visible[order],
+                          detection.region_scale[[0, 1, 3, 2]], detection.world[BODY_MIRROR])
+
+
+def is_side_flip(previous: np.ndarray, current: np.ndarray) -> bool:
+    """Whether the (33, 2) body ``current`` is ``previous`` with left and right exchanged."""
+    a, b = np.array(LIMB_PAIRS).T
+    straight = np.linalg.norm(current[a] - previous[a], axis=1) + np.linalg.norm(current[b] - previous[b], axis=1)
+    crossed = np.linalg.norm(current[a] - previous[b], axis=1) + np.linalg.norm(current[b] - previous[a], axis=1)
+    return bool(np.nansum(crossed) < FLIP_RATIO * np.nansum(straight))
+
+
 def _median_body_visibility(detection: FrameDetection) -> float:
     if np.isnan(detection.region_scale[0]):
         return -1.0
@@ -166,6 +198,8 @@ class _HolisticTracker(Tracker):
         self.graph = detector._graph(static=not video)
         self.fresh = None  # image-mode graph for re-detection, made on first need
         self.redetections = 0
+        self.side_flips = 0
+        self.previous_body: np.ndarray | None = None
 
     def _run(self, graph, image: np.ndarray) -> FrameDetection:
         import cv2
@@ -187,6 +221,14 @@ class _HolisticTracker(Tracker):
             self.redetections += 1
             if _median_body_visibility(candidate) > _median_body_visibility(detection):
                 detection = candidate
+        if self.video:
+            if np.isnan(detection.region_scale[0]):
+                self.previous_body = None
+            else:
+                if self.previous_body is not None and is_side_flip(self.previous_body, detection.mean[BODY]):
+                    detection = swap_sides(detection)
+                    self.side_flips += 1
+                self.previous_body = detection.mean[BODY].copy()
         return detection
 
     def close(self) -> None:

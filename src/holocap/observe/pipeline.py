@@ -51,6 +51,7 @@ class CameraReport:
     frames_with_left_hand: int = 0
     frames_with_right_hand: int = 0
     redetections: int = 0
+    side_flips: int = 0
     detector_failures: int = 0
     detection_seconds: float = 0.0
     frames_detected: int = 0
@@ -283,6 +284,7 @@ def observe(inputs, detector: LandmarkDetector | None = None, sigma_model: Sigma
             finally:
                 cam_cache.write(rows)
                 camera.redetections = getattr(tracker, "redetections", 0)
+                camera.side_flips = getattr(tracker, "side_flips", 0)
                 camera.detection_seconds = time.perf_counter() - camera_began
                 tracker.close()
             camera.problems.extend(problems)
