@@ -193,3 +193,15 @@ def test_cli_observe_writes_observations_and_reports_bad_input(tmp_path, monkeyp
     assert "no person was seen" in result.output
     observations = Observations.load(tmp_path / "o.npz")
     assert observations.shape == (3, 1, 553) and not observations.visible.any()
+
+
+def test_packaged_sigma_model_matches_the_mediapipe_backend():
+    from holocap.observe import MediaPipeHolistic, packaged_sigma_model
+
+    detector = MediaPipeHolistic()
+    model = packaged_sigma_model(detector.name, detector.landmark_sets)
+    assert model.landmark_sets == detector.landmark_sets and "Pose2Sim" in model.source
+    sigma = model(np.full((1, detector.num_landmarks), 0.9), np.array([[1200.0, 200.0, 80.0, 80.0]]))
+    assert np.isfinite(sigma).all() and (sigma > 0).all()
+    # Without a shipped file the backend-agnostic guess is used.
+    assert packaged_sigma_model("nothing", [("x", 2)]).source.startswith("uncalibrated")

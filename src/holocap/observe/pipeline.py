@@ -63,6 +63,9 @@ class ObserveReport:
     cameras: list[CameraReport]
     detection_seconds: float = 0.0
     frames_detected: int = 0
+    # The raw detector outputs behind the observations, for σ calibration: "confidence" (F, C, L)
+    # and "region_scale" (F, C, S).
+    raw: dict[str, np.ndarray] = field(default_factory=dict)
 
     def lines(self) -> list[str]:
         out = []
@@ -294,10 +297,11 @@ def observe(inputs, detector: LandmarkDetector | None = None, sigma_model: Sigma
         if bar is not None:
             bar.close()
         report.detection_seconds = time.perf_counter() - began
-    return _assemble(sources, names, cached, expected, start, stride, detector, sigma_model, reports), report
+    return _assemble(sources, names, cached, expected, start, stride, detector, sigma_model, report), report
 
 
-def _assemble(sources, names, cached, expected, start, stride, detector, sigma_model, reports) -> Observations:
+def _assemble(sources, names, cached, expected, start, stride, detector, sigma_model, report) -> Observations:
+    reports = report.cameras
     frames, cameras, landmarks = max(expected), len(sources), detector.num_landmarks
     regions, world_points = len(detector.landmark_sets), len(detector.world_pose_labels)
     mean = np.full((frames, cameras, landmarks, 2), np.nan, np.float32)
@@ -321,6 +325,7 @@ def _assemble(sources, names, cached, expected, start, stride, detector, sigma_m
         camera.frames_with_body, camera.frames_with_face = int(seen[:, 0].sum()), int(seen[:, 1].sum()) if regions > 1 else 0
         if regions >= 4:
             camera.frames_with_left_hand, camera.frames_with_right_hand = int(seen[:, 2].sum()), int(seen[:, 3].sum())
+    report.raw = {"confidence": confidence, "region_scale": scale}
     sigma = sigma_model(confidence, scale)
     visible &= np.isfinite(sigma) & np.isfinite(mean).all(-1)
     return Observations(camera_names=names, landmark_sets=detector.landmark_sets, mean=mean, sigma=sigma,
