@@ -115,5 +115,58 @@ def observe(
                   " (all from cache)"))
 
 
+@app.command("train-prior")
+def train_prior(
+    data: Path = typer.Option(..., "--data", help="Folder of CMU BVH files (body poses)."),
+    output: Path = typer.Option(..., "-o", "--output", help="Pose prior file to write (.pt)."),
+    epochs_body: int = typer.Option(20, help="Training epochs of the body flow."),
+    epochs_hand: int = typer.Option(10, help="Training epochs of the hand flow."),
+    hand_poses: int = typer.Option(20000, help="Size of the sampled hand-pose library."),
+    shape_output: Path = typer.Option(None, help="Also fit the GMM shape prior and write it here."),
+    seed: int = typer.Option(0, help="Random seed (split, hand library, initialisation)."),
+) -> None:
+    """Train the RealNVP body and hand pose priors (and write the joint limits beside them)."""
+    import os
+
+    from tqdm import tqdm
+
+    from holocap.model import HumanModel
+    from holocap.model.motion import MotionFileError
+    from holocap.prior.train import build_data, train_pose_prior, write_prior
+
+    if not data.is_dir():
+        raise typer.BadParameter(f"{data} is not a folder", param_hint="--data")
+    model = HumanModel()
+    try:
+        prior_data = build_data(model, data, hand_count=hand_poses, seed=seed)
+    except MotionFileError as error:
+        typer.echo(f"error: {error}", err=True)
+        raise typer.Exit(1) from None
+    bars: dict[str, tqdm] = {}
+
+    def progress(name: str, step: int, total: int, loss: float) -> None:
+        if name not in bars:
+            bars[name] = tqdm(total=total, desc=f"{name} flow", unit="step")
+        bars[name].update(1)
+        bars[name].set_postfix(nll=f"{loss:.1f}")
+
+    prior, history = train_pose_prior(model, prior_data, epochs_body=epochs_body, epochs_hand=epochs_hand,
+                                      progress=progress, seed=seed)
+    for bar in bars.values():
+        bar.close()
+    limits_path = output.parent / "joint_limits.pt"
+    write_prior(prior, output, limits_path)
+    for name in ("body", "hand"):
+        values = history[name]["val_nll"]
+        if values:
+            typer.echo(f"{name}: held-out NLL {values[-1]:.1f} nats (train {history[name]['train_nll'][-1]:.1f})")
+    typer.echo(f"wrote {output} ({os.path.getsize(output) / 1e6:.2f} MB) and {limits_path}")
+    if shape_output is not None:
+        from holocap.prior.shape import ShapePrior
+
+        ShapePrior.fit(model, seed=seed).save(shape_output)
+        typer.echo(f"wrote {shape_output}")
+
+
 if __name__ == "__main__":
     app()
