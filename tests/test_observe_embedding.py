@@ -79,3 +79,44 @@ def test_embedding_finds_known_mesh_points_through_noisy_multiview_detections(bo
     error = np.linalg.norm(fitted - truth, axis=-1)
     assert np.median(error) < 0.002 and error.max() < 0.006, error
     assert np.nanmax(residual) < 0.006
+
+
+def test_embed_detector_runs_the_whole_chain_with_a_detector_that_sees_the_truth(bodies):
+    """A stand-in detector 'sees' known mesh points (projected, with noise): embed_detector must
+    triangulate them over views and frames and find the points on the mesh again."""
+    from holocap.observe import FrameDetection, LandmarkDetector, SigmaModel, Tracker
+    from holocap.observe.embedding import embed_detector
+
+    rng = np.random.default_rng(2)
+    cameras = ring_cameras(3)
+    rest = bodies[0]
+    anchors = rng.choice(rest.shape[0], 4, replace=False)
+    truth = bodies[:, anchors]                                    # (S, 4, 3): 4 vertices as landmarks
+    queue = []
+    for s in range(len(bodies)):
+        pixels = cameras.project(torch.as_tensor(truth[s])[None].expand(3, -1, -1)).pixels.numpy()
+        queue.extend(pixels + rng.normal(0, 0.3, pixels.shape))
+
+    class Oracle(LandmarkDetector):
+        name, version, landmark_sets = "oracle", "1", [("a", 1), ("b", 3)]
+
+        def open_track(self, video=True):
+            detector = self
+
+            class _T(Tracker):
+                def __call__(self, image):
+                    out = detector.empty()
+                    out.mean[:] = queue.pop(0)
+                    out.visible[:], out.confidence[:], out.region_scale[:] = True, 1.0, 100.0
+                    return out
+            return _T()
+
+    images = [np.zeros((4, 4, 3), np.uint8)] * 3
+    # Trackers are called camera by camera within a sample, as the queue is laid out.
+    sets, residuals = embed_detector(Oracle(), [(images, cameras, v) for v in bodies],
+                                     SigmaModel.uniform(Oracle.landmark_sets))
+    assert set(sets) == {"a", "b"} and len(sets["b"]) == 3
+    for name, part in (("a", [0]), ("b", [1, 2, 3])):
+        fitted = (bodies[:, sets[name].vertex_indices] * sets[name].weights[None, :, :, None]).sum(2)
+        assert np.linalg.norm(fitted - truth[:, part], axis=-1).max() < 0.003
+        assert np.nanmax(residuals[name]) < 0.003

@@ -98,3 +98,48 @@ def embed_landmarks(name: str, labels, vertices: np.ndarray, targets: np.ndarray
         fitted = (verts[:, indices[l]] * weights[l][None, :, None]).sum(1)
         residuals[l] = float(np.median(np.linalg.norm(fitted - target, axis=-1)))
     return LandmarkSet(name, tuple(labels), indices, weights, vertices.shape[1]), residuals
+
+
+def embed_detector(detector, samples, sigma_model=None, min_views: int = 2, candidates: int = 32,
+                   ) -> tuple[dict[str, LandmarkSet], dict[str, np.ndarray]]:
+    """Embed every landmark of a detector on the mesh, from multi-view renders with ground truth.
+
+    Args:
+        detector: a ``LandmarkDetector`` (run in image mode: renders are independent).
+        samples: iterable of ``(images, cameras, vertices)`` per rendered frame: C (H, W, 3) uint8
+            RGB images, their ``Cameras`` (C cameras, exact), and the (V, 3) ground-truth vertices.
+        sigma_model: weights the triangulation by 1/σ (default: the detector's packaged model).
+        min_views: views that must see a landmark for it to be triangulated in a frame.
+    Returns:
+        one ``LandmarkSet`` per detector set (named like it), and each set's (L,) median 3D
+        residual in metres (NaN for landmarks never triangulated).
+    """
+    from holocap.observe.sigma import packaged_sigma_model
+
+    if sigma_model is None:
+        sigma_model = packaged_sigma_model(detector.name, detector.landmark_sets)
+    all_vertices, all_targets, all_valid = [], [], []
+    trackers: list = []
+    try:
+        for images, cameras, vertices in samples:
+            while len(trackers) < len(images):
+                trackers.append(detector.open_track(video=False))
+            detections = [tracker(image) for tracker, image in zip(trackers, images)]
+            pixels = np.stack([d.mean for d in detections])
+            visible = np.stack([d.visible for d in detections])
+            sigma = np.stack([sigma_model(d.confidence, d.region_scale) for d in detections])
+            points, views = triangulate(pixels, visible, cameras, 1.0 / np.maximum(np.nan_to_num(sigma, nan=1.0), 1e-3))
+            all_vertices.append(np.asarray(vertices, np.float64))
+            all_targets.append(points)
+            all_valid.append(views >= min_views)
+    finally:
+        for tracker in trackers:
+            tracker.close()
+    vertices, targets, valid = np.stack(all_vertices), np.stack(all_targets), np.stack(all_valid)
+    sets, residuals = {}, {}
+    for (name, _), part in zip(detector.landmark_sets, detector.region_slices):
+        labels = getattr(detector, "set_labels", None)
+        labels = labels(name) if callable(labels) else [f"{name}_{i}" for i in range(part.stop - part.start)]
+        sets[name], residuals[name] = embed_landmarks(name, labels, vertices, targets[:, part], valid[:, part],
+                                                      candidates=candidates)
+    return sets, residuals

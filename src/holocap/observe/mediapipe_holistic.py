@@ -115,6 +115,10 @@ class MediaPipeHolistic(LandmarkDetector):
         return (f"{self.name}/{self.version}/max_side={self.max_side}/redetect={self.redetect_below}/"
                 f"smooth={self.smooth}/det={self.min_detection_confidence}/track={self.min_tracking_confidence}")
 
+    @staticmethod
+    def set_labels(set_name: str) -> tuple[str, ...]:
+        return set_labels(set_name)
+
     def _graph(self, static: bool):
         import mediapipe as mp
 
