@@ -3,6 +3,7 @@ whether feeding full-resolution frames (face and hand crops cut at full resoluti
 downscaled frames, judged by cross-view consistency with the Qualisys calibration.
 
     .venv/bin/python benchmarks/observe_speed.py [--frames 100] [--max-sides none,960] [--save DIR]
+    .venv/bin/python benchmarks/observe_speed.py --detector-only [--frames 100]
 
 For each path: frames per second per view, end to end (decode + detect, no cache), and the
 decode-only rate; then, per landmark group, the leave-one-view-out reprojection error: each
@@ -48,13 +49,38 @@ def leave_one_out(observations, cameras) -> np.ndarray:
     return error
 
 
+def detector_only(videos, frames: int, chunk: int = 20) -> dict:
+    """Per view: detection rate on pre-decoded frames, timed in chunks of ``chunk`` frames; the
+    best chunk is the figure least disturbed by other jobs on a shared machine."""
+    out = {}
+    detector = MediaPipeHolistic()
+    for video in videos:
+        images = [f.image for f in open_source(video).frames(stop=frames)]
+        tracker = detector.open_track()
+        tracker(images[0])  # graph start-up
+        rates = []
+        for first in range(1, len(images) - chunk + 1, chunk):
+            began = time.perf_counter()
+            for image in images[first:first + chunk]:
+                tracker(image)
+            rates.append(chunk / (time.perf_counter() - began))
+        tracker.close()
+        out[video.stem] = {"best_chunk_fps": max(rates), "median_chunk_fps": float(np.median(rates))}
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--frames", type=int, default=100)
     parser.add_argument("--max-sides", default="none,960")
+    parser.add_argument("--detector-only", action="store_true",
+                        help="only time detection on pre-decoded frames (best and median of 20-frame chunks)")
     parser.add_argument("--save", type=Path, default=None, help="write each path's Observations here")
     args = parser.parse_args()
     videos = [DEMO / "videos" / f"{n}.mp4" for n in NAMES]
+    if args.detector_only:
+        print(json.dumps(detector_only(videos, args.frames), indent=1))
+        return
     cameras = load_qualisys_calibration(DEMO / "Calib.qca.txt")
     cameras = cameras.select([cameras.names.index(n) for n in NAMES])
     began = time.perf_counter()
