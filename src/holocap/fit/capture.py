@@ -1,0 +1,351 @@
+"""Calibration-free capture: observations → initialisation → staged fit → world space → files.
+
+``fit_observations`` does the work on ``Observations`` (any detector, any number of views);
+``Capture`` is its result with a versioned file format (docs/FORMAT.md).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from holocap.camera import Cameras, default_intrinsics, load_cameras_json, save_cameras_json
+from holocap.fit.initialise import (body_poses_in_view, placement_from_view_poses, pose_from_3d_points,
+                                    rig_from_view_poses)
+from holocap.fit.solver import FitWeights, Prior, SequenceFit, Stage, StageReport, default_stages
+from holocap.fit.sync import estimate_time_offsets
+from holocap.fit.world import apply_alignment, floor_alignment
+from holocap.model import HumanModel, HumanParams, LandmarkSet, packaged_landmark_set
+from holocap.model.body_joints import body_joint_set
+from holocap.npzfile import read_npz, write_npz_atomic
+from holocap.observe import Observations
+
+logger = logging.getLogger(__name__)
+
+FILE_FORMAT = "holocap.capture"
+FILE_VERSION = 1
+# A camera that sees fewer visible landmarks than this over the whole sequence is dropped.
+MIN_LANDMARKS_PER_CAMERA = 50
+SOLE_POINTS_PER_FOOT = 6
+
+
+class CaptureError(RuntimeError):
+    """Capture cannot proceed (no person seen, no usable view); the message says why."""
+
+
+class CaptureFileError(ValueError):
+    """A capture folder that cannot be read; the message names the file and the field."""
+
+
+@dataclass
+class CaptureOptions:
+    """Settings of ``fit_observations``.
+
+    iterations: L-BFGS iterations of the placement and camera stages (the body stage gets twice).
+    height: the subject's height in metres, when known: it fixes the scale of the scene.
+    fps: frame rate for time offsets (None: from the observations' timestamps).
+    estimate_time_offsets: estimate per-camera offsets from 2D motion (several views).
+    """
+
+    iterations: int = 30
+    height: float | None = None
+    fps: float | None = None
+    estimate_time_offsets: bool = True
+    weights: FitWeights = field(default_factory=FitWeights)
+
+
+@dataclass
+class Capture:
+    """One person captured over F frames by C cameras.
+
+    params: fitted parameters (world: y up, floor at y = 0, metres).
+    cameras: the cameras in that world, with their time offsets.
+    frame_confidence: (F,) in [0, 1] — visible fraction of landmarks times fit quality.
+    reprojection_error_px: (F, C) mean pixel error of the visible landmarks (NaN: none seen).
+    timestamps: (F,) seconds on the reference camera's clock.
+    summary: timings per stage, residuals, warnings (also written as summary.json).
+    """
+
+    params: HumanParams
+    cameras: Cameras
+    frame_confidence: np.ndarray
+    reprojection_error_px: np.ndarray
+    timestamps: np.ndarray
+    summary: dict
+
+    def save(self, folder: str | os.PathLike, labels: dict[str, list[str]] | None = None) -> None:
+        """Write ``capture.npz``, ``cameras.json`` and ``summary.json`` into ``folder`` (atomically each)."""
+        folder = Path(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        arrays = {f"params/{name}": value.detach().cpu().numpy() for name, value in self.params.tensors().items()}
+        arrays.update({
+            "format": np.array(FILE_FORMAT), "version": np.array(FILE_VERSION),
+            "camera_names": np.array(self.cameras.names),
+            "frame_confidence": self.frame_confidence.astype(np.float32),
+            "reprojection_error_px": self.reprojection_error_px.astype(np.float32),
+            "timestamps": self.timestamps.astype(np.float64),
+        })
+        for name, names in (labels or {}).items():
+            arrays[f"labels/{name}"] = np.array(names)
+        write_npz_atomic(folder / "capture.npz", arrays)
+        save_cameras_json(self.cameras, folder / "cameras.json")
+        temporary = folder / ".summary.json.tmp"
+        temporary.write_text(json.dumps(self.summary, indent=2, default=float))
+        os.replace(temporary, folder / "summary.json")
+
+    @classmethod
+    def load(cls, folder: str | os.PathLike) -> "Capture":
+        folder = Path(folder)
+        path = folder / "capture.npz"
+        arrays = read_npz(path, FILE_FORMAT, FILE_VERSION, CaptureFileError)
+        values = {}
+        for name in HumanParams.__dataclass_fields__:
+            if f"params/{name}" not in arrays:
+                raise CaptureFileError(f"{path}: missing field 'params/{name}'")
+            values[name] = torch.as_tensor(arrays[f"params/{name}"])
+        for key in ("frame_confidence", "reprojection_error_px", "timestamps"):
+            if key not in arrays:
+                raise CaptureFileError(f"{path}: missing field '{key}'")
+        summary_path = folder / "summary.json"
+        summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
+        return cls(HumanParams(**values), load_cameras_json(folder / "cameras.json", dtype=torch.float32),
+                   arrays["frame_confidence"], arrays["reprojection_error_px"], arrays["timestamps"], summary)
+
+
+def sole_landmark_set(model: HumanModel) -> LandmarkSet:
+    """Points under each foot (the lowest vertices of each sole at rest), for floor contacts."""
+    with torch.no_grad():
+        rest = model(model.neutral_params(1)).vertices[0].numpy()
+    rows = []
+    for side in (1.0, -1.0):  # the subject's left foot has x > 0
+        candidates = np.flatnonzero(rest[:, 0] * side > 0.05)
+        rows.extend(candidates[np.argsort(rest[candidates, 1])[:SOLE_POINTS_PER_FOOT]])
+    rows = np.asarray(rows)[:, None]
+    return LandmarkSet("soles", tuple(f"sole_{i}" for i in range(len(rows))), rows, np.ones((len(rows), 1)),
+                       model.num_vertices)
+
+
+def _height(model: HumanModel, body_shape: torch.Tensor) -> float:
+    params = model.neutral_params(1).replace(body_shape=body_shape)
+    with torch.no_grad():
+        vertices = model(params).vertices[0]
+    return float(vertices[:, 1].max() - vertices[:, 1].min())
+
+
+def shape_for_height(model: HumanModel, height: float) -> torch.Tensor:
+    """Average body shape with the ``height`` phenotype set so the body is ``height`` metres tall."""
+    body_shape = model.neutral_params(1).body_shape.clone()
+    index = model.body_shape_labels.index("height")
+    low, high = 0.0, 1.0
+    for _ in range(20):  # bisection: the height phenotype grows the body monotonically
+        body_shape[index] = 0.5 * (low + high)
+        if _height(model, body_shape) < height:
+            low = float(body_shape[index])
+        else:
+            high = float(body_shape[index])
+    return body_shape
+
+
+def _world_pose_targets(observations: Observations, landmark_sets: list[LandmarkSet], camera: int):
+    """The IK problem posed by one view's 3D world pose.
+
+    Returns the model set of the world-pose points (a subset of the set whose labels name
+    them), the targets (F, L, 3) and their weights (F, L): visible and finite points count.
+    """
+    labels = observations.world_pose_labels
+    for parent in landmark_sets:
+        shared = [label for label in labels if label in parent.labels]
+        if len(shared) < 6:
+            continue
+        targets = torch.as_tensor(observations.world_pose[:, camera, [labels.index(l) for l in shared]])
+        rows = observations.set_slice(parent.name)
+        visible = observations.visible[:, camera, rows][:, [parent.index(l) for l in shared]]
+        weights = torch.as_tensor(visible, dtype=torch.float32) * torch.isfinite(targets).all(-1)
+        return parent.subset(shared, name=f"{parent.name}_world"), torch.nan_to_num(targets), weights
+    raise CaptureError("the observations' 3D world pose names no landmark of the model's sets")
+
+
+def _initial_params(model, observations, landmark_sets, reference, options, body_shape, priors) -> HumanParams:
+    """Pose and proportions by IK from the reference view's 3D pose (neutral when there is none).
+
+    Both the detector's world pose and the reference camera use camera-like axes (x right,
+    y down, z away), so the start faces the camera: a half turn about x from the model's
+    y-up, facing +z rest.
+    """
+    frames = observations.shape[0]
+    facing_camera = torch.tensor([[np.pi, 0.0, 0.0]]).repeat(frames, 1)
+    initial = model.neutral_params(frames).replace(body_shape=body_shape, global_orient=facing_camera)
+    if observations.world_pose is None:
+        return initial
+    world_set, targets, weights = _world_pose_targets(observations, landmark_sets, reference)
+    pose_prior = {"pose": priors["pose"]} if "pose" in priors else None
+    fitted = pose_from_3d_points(model, world_set, targets, weights, initial, pose_prior, options.iterations)
+    return fitted.replace(body_shape=body_shape) if options.height is not None else fitted
+
+
+def fit_observations(model: HumanModel, observations: Observations, image_sizes: np.ndarray,
+                     landmark_sets: list[LandmarkSet] | None = None, priors: dict[str, Prior] | None = None,
+                     options: CaptureOptions | None = None, progress=None) -> Capture:
+    """Cameras and the person's parameters from observations alone (no calibration).
+
+    Args:
+        observations: (F, C, L) detections, ideally with a 3D world pose for initialisation.
+        image_sizes: (C, 2) (width, height) of each view.
+        landmark_sets: model sets matching ``observations.landmark_sets`` (default: the packaged
+            sets of the same names).
+        progress: optional callable(stage_name) told as each stage starts.
+    """
+    options = options or CaptureOptions()
+    priors = priors or {}
+    timings, warnings_list = {}, []
+    start_time = time.perf_counter()
+    landmark_sets = landmark_sets or [packaged_landmark_set(name) for name, _ in observations.landmark_sets]
+
+    seen_per_camera = observations.visible.sum(axis=(0, 2))
+    if seen_per_camera.max() < MIN_LANDMARKS_PER_CAMERA:
+        raise CaptureError("no person was seen in any view")
+    kept = np.flatnonzero(seen_per_camera >= MIN_LANDMARKS_PER_CAMERA)
+    for camera in np.flatnonzero(seen_per_camera < MIN_LANDMARKS_PER_CAMERA):
+        message = f"camera '{observations.camera_names[camera]}' never sees the person: dropped"
+        warnings.warn(message)
+        warnings_list.append(message)
+    observations = _select_cameras(observations, kept)
+    image_sizes = np.asarray(image_sizes)[kept]
+    frames, count, _ = observations.shape
+    names = observations.camera_names
+    # The reference view: the one that sees the most landmarks (the paper: lowest mean σ).
+    reference = int(np.argmax(observations.visible.sum(axis=(0, 2))))
+
+    K = torch.stack([default_intrinsics(int(w), int(h)) for w, h in image_sizes])
+    body_shape = (shape_for_height(model, options.height) if options.height is not None
+                  else model.neutral_params(1).body_shape)
+
+    _tell(progress, "initialise")
+    stage_start = time.perf_counter()
+    initial = _initial_params(model, observations, landmark_sets, reference, options, body_shape, priors)
+    body_frame = initial.replace(global_orient=torch.zeros_like(initial.global_orient),
+                                 transl=torch.zeros_like(initial.transl))
+    with torch.no_grad():
+        output = model(body_frame, landmark_sets=landmark_sets, vertices=False)
+    body_points = torch.cat([output.landmarks[s.name] for s in landmark_sets], dim=1).double().numpy()
+    views = [body_poses_in_view(body_points, observations.mean[:, c], observations.visible[:, c], K[c].numpy())
+             for c in range(count)]
+    if not views[reference].ok.any():
+        raise CaptureError(f"the body could not be placed in the reference view '{names[reference]}'")
+    R, t, support = rig_from_view_poses(views, reference=reference)
+    for camera in np.flatnonzero(support == 0):
+        if camera != reference:
+            message = f"camera '{names[camera]}' shares no frame with the reference view: its pose is a guess"
+            warnings.warn(message)
+            warnings_list.append(message)
+    global_orient, transl = placement_from_view_poses(views[reference])
+    initial = initial.replace(global_orient=global_orient, transl=transl)
+    time_offsets = np.zeros(count)
+    if options.estimate_time_offsets and count > 1:
+        fps = options.fps or _fps(observations)
+        body_set = observations.landmark_sets[0][0]
+        time_offsets, _ = estimate_time_offsets(observations, body_set, fps, reference=reference)
+    cameras = Cameras(names=list(names), K=K, dist=torch.zeros(count, 4, dtype=torch.float64),
+                      R=torch.as_tensor(R), t=torch.as_tensor(t), image_size=torch.as_tensor(image_sizes),
+                      time_offset=torch.as_tensor(time_offsets))
+    timings["initialise"] = time.perf_counter() - stage_start
+
+    fit = SequenceFit(model, landmark_sets, observations, cameras, initial, priors, options.weights,
+                      reference_camera=reference)
+    reports: list[StageReport] = []
+    for stage in default_stages(count, options.iterations):
+        if options.height is not None:
+            stage = _without(stage, "body_shape")
+        _tell(progress, stage.name)
+        reports.append(fit.run_stage(stage))
+        timings[stage.name] = reports[-1].seconds
+
+    params = fit.params().map(lambda value: value.detach())
+    params = params.replace(expression=params.expression.clamp(0.0, 1.0))
+    cameras = fit.cameras()
+    _tell(progress, "world")
+    stage_start = time.perf_counter()
+    soles, joints = sole_landmark_set(model), body_joint_set()
+    with torch.no_grad():
+        output = model(params, landmark_sets=[soles, joints], vertices=False)
+    joint_points = output.landmarks["body_joints"].double().numpy()
+    alignment = floor_alignment(output.landmarks["soles"].double().numpy(),
+                                joint_points[:, joints.index("head")], joint_points[:, joints.index("pelvis")])
+    params, cameras = apply_alignment(alignment, params, cameras.to(dtype=torch.float64))
+    timings["world"] = time.perf_counter() - stage_start
+
+    errors, confidence = _quality(fit, observations, options.weights.robust_scale)
+    timings["total"] = time.perf_counter() - start_time
+    summary = {
+        "frames": frames, "cameras": list(names), "reference_camera": names[reference],
+        "timings_s": timings,
+        "stages": [{"name": r.name, "energy_before": r.energy_before, "energy_after": r.energy_after,
+                    "terms": r.terms, "seconds": r.seconds} for r in reports],
+        "reprojection_error_px": {name: float(np.nanmedian(errors[:, c])) if np.isfinite(errors[:, c]).any()
+                                  else None for c, name in enumerate(names)},
+        "time_offsets_s": {name: float(offset) for name, offset in zip(names, time_offsets)},
+        "world": {"up_from": alignment.source, "floor_contacts": alignment.contacts},
+        "height_m": _height(model, params.body_shape),
+        "unreliable_frames": [int(f) for f in np.flatnonzero(confidence < 0.5)],
+        "warnings": warnings_list,
+    }
+    return Capture(params, cameras.to(dtype=torch.float32), confidence, errors,
+                   observations.timestamps[:, reference].astype(np.float64), summary)
+
+
+def _tell(progress, stage: str) -> None:
+    logger.info("capture: %s", stage)
+    if progress is not None:
+        progress(stage)
+
+
+def _without(stage: Stage, variable: str) -> Stage:
+    return Stage(stage.name, tuple(v for v in stage.variables if v != variable), stage.iterations)
+
+
+def _fps(observations: Observations) -> float:
+    steps = np.diff(observations.timestamps[:, 0])
+    steps = steps[steps > 0]
+    return float(1.0 / np.median(steps)) if len(steps) else 30.0
+
+
+def _select_cameras(observations: Observations, cameras: np.ndarray) -> Observations:
+    if len(cameras) == len(observations.camera_names):
+        return observations
+    return Observations(
+        camera_names=[observations.camera_names[c] for c in cameras], landmark_sets=observations.landmark_sets,
+        mean=observations.mean[:, cameras], sigma=observations.sigma[:, cameras],
+        visible=observations.visible[:, cameras], timestamps=observations.timestamps[:, cameras],
+        detector=observations.detector,
+        world_pose=None if observations.world_pose is None else observations.world_pose[:, cameras],
+        world_pose_labels=observations.world_pose_labels)
+
+
+def _quality(fit: SequenceFit, observations: Observations, robust_scale: float | None) -> tuple[np.ndarray, np.ndarray]:
+    """Per frame and view mean pixel error (F, C), and per-frame confidence (F,) in [0, 1].
+
+    Confidence = (fraction of landmarks seen in the best view) × (share of seen landmarks
+    fitted within 3 σ): low where the person is hidden or the fit disagrees with the detections.
+    """
+    from holocap.camera.projection import project_points
+
+    with torch.no_grad():
+        points = fit.landmarks(fit.params())
+        K, R, t = fit.camera_tensors()
+        pixels = project_points(points[:, None], K, R, t, fit.base_cameras.dist).pixels.numpy()
+    distance = np.linalg.norm(pixels - observations.mean, axis=-1)
+    visible = observations.visible
+    with np.errstate(invalid="ignore"):
+        errors = np.where(visible, distance, 0.0).sum(-1) / visible.sum(-1)
+        within = np.where(visible, distance <= 3.0 * observations.sigma, False).sum(axis=(1, 2)) / visible.sum(axis=(1, 2))
+    seen_fraction = visible.mean(axis=2).max(axis=1)
+    confidence = np.nan_to_num(within) * seen_fraction
+    return np.where(visible.any(-1), errors, np.nan), confidence

@@ -1,0 +1,92 @@
+"""Calibration-free capture on exact synthetic detections: cameras, body, world, files."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import roma
+import torch
+
+from holocap.camera import umeyama
+from holocap.fit.capture import Capture, CaptureError, CaptureOptions, fit_observations
+from holocap.model.body_joints import body_joint_set
+from holocap.model.sampling import random_params
+from holocap.observe import Observations
+from test_fit import look_at_cameras, surface_set
+
+
+def synthetic_capture_problem(model, generator, frames=4, noise_px=0.5):
+    """Three cameras around a person on a floor at y = 0, detections with a 3D world pose."""
+    cameras = look_at_cameras([[0.0, 1.0, 3.2], [2.8, 1.2, 1.3], [-2.6, 0.9, 1.6]], target=(0.0, 0.9, 0.0))
+    neutral = model.neutral_params(frames)
+    # A smooth motion: one random pose, drifting a little from frame to frame.
+    drawn = random_params(model, 2, generator, pose_std=0.1)
+    blend = torch.linspace(0.0, 1.0, frames)[:, None, None] * 0.3
+    body_pose = (1 - blend) * drawn.body_pose[0] + blend * drawn.body_pose[1]
+    truth = neutral.replace(body_pose=body_pose, global_orient=torch.tensor([[0.0, 0.4, 0.0]]).repeat(frames, 1),
+                            transl=torch.stack([torch.linspace(0, 0.1, frames), torch.full((frames,), 0.9),
+                                                torch.zeros(frames)], 1))
+    joints, surface = body_joint_set(), surface_set(model, 120)
+    with torch.no_grad():
+        output = model(truth, landmark_sets=[joints, surface], vertices=False)
+    points = torch.cat([output.landmarks["body_joints"], output.landmarks["surface"]], 1).double()
+    projection = cameras.project(points[:, None].expand(-1, 3, -1, -1))
+    rng = np.random.default_rng(0)
+    pixels = projection.pixels.numpy() + rng.normal(0, noise_px, projection.pixels.shape)
+    body = output.landmarks["body_joints"].double()
+    hip_centred = body - body[:, [0]]
+    world_pose = torch.einsum("cij,flj->fcli", cameras.R, hip_centred).numpy()  # camera axes, like MediaPipe's
+    observations = Observations(
+        camera_names=cameras.names, landmark_sets=[("body_joints", 22), ("surface", 120)], mean=pixels,
+        sigma=np.full(projection.depth.shape, 1.0), visible=projection.depth.numpy() > 0,
+        timestamps=np.tile(np.arange(frames)[:, None] / 30.0, (1, 3)), detector="synthetic",
+        world_pose=world_pose, world_pose_labels=list(joints.labels))
+    return observations, cameras, truth, [joints, surface]
+
+
+def test_capture_recovers_cameras_and_body_up_to_similarity(model, generator, tmp_path):
+    observations, cameras, truth, sets = synthetic_capture_problem(model, generator)
+    sizes = cameras.image_size.numpy()
+    capture = fit_observations(model, observations, sizes, landmark_sets=sets,
+                               options=CaptureOptions(iterations=25, estimate_time_offsets=False))
+    joints = body_joint_set()
+    with torch.no_grad():
+        estimate = model(capture.params, landmark_sets=[joints], vertices=False).landmarks["body_joints"]
+        expected = model(truth, landmark_sets=[joints], vertices=False).landmarks["body_joints"]
+    scale, rotation, translation = umeyama(estimate.reshape(-1, 3).double(), expected.reshape(-1, 3).double())
+    aligned = scale * estimate.reshape(-1, 3).double() @ rotation.T + translation
+    mpjpe = (aligned - expected.reshape(-1, 3)).norm(dim=-1).mean()
+    assert mpjpe < 0.03, mpjpe
+    # Camera orientations relative to the reference agree with the truth.
+    reference = cameras.names.index(capture.summary["reference_camera"])
+    found = capture.cameras.R.double() @ capture.cameras.R[reference].double().T
+    true = cameras.R @ cameras.R[reference].T
+    assert roma.rotmat_geodesic_distance(found, true).max() < np.radians(2.0)
+    # World: y up, feet on the floor.
+    assert capture.summary["world"]["up_from"] in ("floor contacts", "body up axis")
+    with torch.no_grad():
+        vertices = model(capture.params).vertices
+    assert abs(float(vertices[..., 1].min())) < 0.05
+    assert np.nanmedian(capture.reprojection_error_px) < 3.0
+    capture.save(tmp_path / "out")
+    loaded = Capture.load(tmp_path / "out")
+    torch.testing.assert_close(loaded.params.body_pose, capture.params.body_pose)
+    assert loaded.cameras.names == capture.cameras.names
+    assert (tmp_path / "out" / "summary.json").exists()
+
+
+def test_a_camera_that_never_sees_the_person_is_dropped_and_no_person_is_an_error(model, generator):
+    observations, cameras, _, sets = synthetic_capture_problem(model, generator, frames=2)
+    visible = observations.visible.copy()
+    visible[:, 2] = False
+    blind = Observations(observations.camera_names, observations.landmark_sets, observations.mean,
+                         observations.sigma, visible, observations.timestamps, world_pose=observations.world_pose,
+                         world_pose_labels=observations.world_pose_labels)
+    with pytest.warns(UserWarning, match="'cam2' never sees the person"):
+        capture = fit_observations(model, blind, cameras.image_size.numpy(), landmark_sets=sets,
+                                   options=CaptureOptions(iterations=5, estimate_time_offsets=False))
+    assert capture.cameras.names == ["cam0", "cam1"]
+    nobody = Observations(observations.camera_names, observations.landmark_sets, observations.mean,
+                          observations.sigma, np.zeros_like(visible), observations.timestamps)
+    with pytest.raises(CaptureError, match="no person"):
+        fit_observations(model, nobody, cameras.image_size.numpy(), landmark_sets=sets)
