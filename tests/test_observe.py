@@ -205,3 +205,21 @@ def test_packaged_sigma_model_matches_the_mediapipe_backend():
     assert np.isfinite(sigma).all() and (sigma > 0).all()
     # Without a shipped file the backend-agnostic guess is used.
     assert packaged_sigma_model("nothing", [("x", 2)]).source.startswith("uncalibrated")
+
+
+def test_world_pose_round_trips_and_old_files_without_it_still_load(tmp_path):
+    from holocap.observe import ObservationsError
+
+    rng = np.random.default_rng(3)
+    common = dict(camera_names=["a"], landmark_sets=[("s", 2)], mean=rng.uniform(0, 9, (4, 1, 2, 2)),
+                  sigma=np.ones((4, 1, 2)), visible=np.ones((4, 1, 2), bool), timestamps=np.zeros((4, 1)))
+    with_world = Observations(**common, world_pose=rng.normal(size=(4, 1, 3, 3)), world_pose_labels=["x", "y", "z"])
+    with_world.save(tmp_path / "w.npz")
+    loaded = Observations.load(tmp_path / "w.npz")
+    np.testing.assert_allclose(loaded.world_pose, with_world.world_pose)
+    assert loaded.world_pose_labels == ["x", "y", "z"]
+    Observations(**common).save(tmp_path / "old.npz")       # the v1 layout without the optional keys
+    assert "world_pose" not in np.load(tmp_path / "old.npz").files
+    assert Observations.load(tmp_path / "old.npz").world_pose is None
+    with pytest.raises(ObservationsError, match="world_pose"):
+        Observations(**common, world_pose=np.zeros((3, 1, 3, 3)), world_pose_labels=["x", "y", "z"])
