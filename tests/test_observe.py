@@ -121,7 +121,8 @@ def test_bad_inputs_raise_clear_errors_before_any_work(tmp_path):
     good = write_video(tmp_path / "good.avi")
     (tmp_path / "empty.mp4").write_bytes(b"")
     (tmp_path / "junk.mp4").write_bytes(b"not a video at all" * 100)
-    for bad, message in ((tmp_path / "missing.mp4", "does not exist"), (tmp_path / "empty.mp4", "empty file"),
+    write_video(tmp_path / "zero.avi", frames=0)            # a valid container with no frame
+    for bad, message in ((tmp_path / "zero.avi", "no decodable frames"), (tmp_path / "missing.mp4", "does not exist"), (tmp_path / "empty.mp4", "empty file"),
                          (tmp_path / "junk.mp4", "cannot open it as a video")):
         detector = BrightSpotDetector()
         with pytest.raises(InputError, match=message):
