@@ -107,12 +107,52 @@ def observe(
         raise typer.Exit(130)
     for line in report.lines():
         typer.echo(line)
-    observations.save(out)
+    try:
+        observations.save(out)
+    except OSError as error:
+        typer.echo(f"error: cannot write {out}: {error.strerror or error} (the detections are cached; "
+                   "rerun with another -o)", err=True)
+        raise typer.Exit(1)
     frames, cameras, landmarks = observations.shape
     rate = report.frames_detected / report.detection_seconds if report.frames_detected else float("nan")
     typer.echo(f"wrote {out}: {frames} frames x {cameras} cameras x {landmarks} landmarks"
                + (f" ({report.frames_detected} frames detected at {rate:.1f} frames/s)" if report.frames_detected else
                   " (all from cache)"))
+
+
+@app.command()
+def synth(
+    out: Path = typer.Option(..., "--out", help="Dataset folder (created; an existing one is resumed)."),
+    scenes: int = typer.Option(1, "--scenes", help="Number of scenes (people, motions, rigs)."),
+    views: int = typer.Option(4, "--views", help="Cameras per scene, 1-8."),
+    frames: int = typer.Option(1, "--frames", help="Contiguous frames per scene."),
+    res: int = typer.Option(512, "--res", help="Short image side in pixels (>= 32)."),
+    samples: int = typer.Option(16, "--samples", help="Cycles samples per pixel (denoised)."),
+    seed: int = typer.Option(0, "--seed", help="Dataset seed; scene i uses a seed derived from it."),
+    aspect: str = typer.Option("random", "--aspect", help="random, square, landscape or portrait."),
+    motion: list[Path] = typer.Option(None, "--motion", help="BVH file(s) to draw body motion from "
+                                      "(default: ../shared/data/cmu_bvh_samples)."),
+    jitter: bool = typer.Option(False, "--jitter", help="Hand-held-like camera shake over the frames."),
+    closeups: float = typer.Option(0.0, "--closeups", help="Probability that a camera frames the head."),
+    ray: str = typer.Option(None, "--ray", help="Ray cluster address ('local' starts one) to spread scenes."),
+) -> None:
+    """Render synthetic humans with exact ground truth (docs/SYNTH.md); re-runs resume."""
+    from holocap.synth import SceneConfig, SynthError, generate
+
+    config = SceneConfig(num_views=views, num_frames=frames, resolution=res, samples=samples, aspect=aspect,
+                         motion_files=[str(p) for p in motion] if motion else None, camera_jitter=jitter,
+                         closeup_probability=closeups)
+    try:
+        report = generate(out, scenes, config, seed=seed, ray_address=ray)
+    except SynthError as error:
+        typer.echo(f"error: {error}", err=True)
+        raise typer.Exit(2)
+    except KeyboardInterrupt:
+        typer.echo("interrupted: finished frames are kept; run the same command again to resume", err=True)
+        raise typer.Exit(130)
+    per_frame = report.render_seconds / report.rendered_frames if report.rendered_frames else float("nan")
+    typer.echo(f"wrote {out}: {report.rendered_frames} frames rendered, {report.skipped_frames} already there"
+               + (f" ({per_frame:.2f} s render per frame, all views)" if report.rendered_frames else ""))
 
 
 @app.command("train-prior")

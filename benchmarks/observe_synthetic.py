@@ -1,0 +1,160 @@
+"""MediaPipe Holistic on synthetic renders with exact ground truth: landmark embedding on the mesh,
+pixel accuracy by visibility, and σ calibration.
+
+    .venv/bin/python benchmarks/observe_synthetic.py DATASET [--make N_SCENES] [--res 512] [--write]
+
+DATASET is a holocap.synth dataset (``--make N`` renders N one-frame, 4-view scenes into it first,
+resumably). Scenes are split in two: even scenes **fit** (the embedding: each landmark triangulated
+from the views that saw it, then ``embed_landmarks`` over frames; and the σ model), odd scenes
+**test**: ground-truth 2D landmarks are the embedded points of the true mesh, projected with the
+exact cameras; a landmark counts as occluded when the mesh vertex with the largest weight is not
+visible in that view. ``--write`` ships the embedding as src/holocap/data/landmarks/mediapipe_*.npz
+and the σ model as src/holocap/data/observe/sigma_mediapipe_holistic.npz.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from holocap.camera import Cameras
+from holocap.observe import MediaPipeHolistic, SigmaModel, calibration_report, fit_sigma_model
+from holocap.observe.embedding import embed_landmarks, triangulate
+from holocap.observe.sigma import packaged_sigma_model
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def load_frames(dataset: Path):
+    """Yield (name, images, cameras, vertices (V,3), vertex visibility (C,V)) for every rendered frame."""
+    for scene in sorted(dataset.glob("scene_*")):
+        for frame_file in sorted((scene / "frames").glob("[0-9][0-9][0-9][0-9][0-9][0-9].npz")):
+            if not frame_file.with_suffix(".done").exists():   # holocap.synth marks finished frames
+                continue
+            with np.load(frame_file) as data:
+                names = [str(n) for n in data["camera_names"]]
+                K, R, t, size = data["K"], data["R"], data["t"], data["image_size"]
+                vertices = data["vertices"].astype(np.float64)
+            images, visible = [], []
+            for c in range(len(names)):
+                stem = scene / "frames" / f"{frame_file.stem}_cam{c}"
+                images.append(cv2.cvtColor(cv2.imread(str(stem.with_suffix(".png"))), cv2.COLOR_BGR2RGB))
+                with np.load(stem.with_suffix(".npz")) as view:
+                    visible.append(view["visible"].astype(bool))
+            cameras = Cameras(names, torch.as_tensor(K), torch.zeros(len(names), 4, dtype=torch.float64),
+                              torch.as_tensor(R), torch.as_tensor(t), torch.as_tensor(size))
+            yield f"{scene.name}/{frame_file.stem}", images, cameras, vertices, np.stack(visible)
+
+
+def detect_all(dataset: Path, detector: MediaPipeHolistic) -> list[dict]:
+    cache = dataset / "observe_mediapipe_detections.npz"
+    samples = []
+    tracker = detector.open_track(video=False)
+    stored = dict(np.load(cache, allow_pickle=False)) if cache.exists() else {}
+    for name, images, cameras, vertices, visible in load_frames(dataset):
+        key = name.replace("/", "__")
+        if f"{key}__mean" in stored:
+            arrays = {k: stored[f"{key}__{k}"] for k in ("mean", "confidence", "visible", "region_scale")}
+        else:
+            detections = [tracker(image) for image in images]
+            arrays = {k: np.stack([getattr(d, k) for d in detections]) for k in ("mean", "confidence", "visible",
+                                                                                  "region_scale")}
+            stored.update({f"{key}__{k}": v for k, v in arrays.items()})
+            np.savez(cache, **stored)
+        samples.append({"name": name, "cameras": cameras, "vertices": vertices, "vertex_visible": visible, **arrays})
+    tracker.close()
+    return samples
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("dataset", type=Path)
+    parser.add_argument("--make", type=int, default=0, help="render this many scenes first (holocap.synth)")
+    parser.add_argument("--res", type=int, default=512)
+    parser.add_argument("--write", action="store_true")
+    args = parser.parse_args()
+    if args.make:
+        from holocap.synth.dataset import generate
+        from holocap.synth.scene import SceneConfig
+
+        config = SceneConfig(num_views=4, num_frames=1, resolution=args.res, samples=16, aspect="portrait",
+                             distractor_probability=0.0, max_occluders=0)
+        print(generate(args.dataset, args.make, config, seed=0))
+    detector = MediaPipeHolistic()
+    samples = detect_all(args.dataset, detector)
+    if len(samples) < 4:
+        raise SystemExit(f"{args.dataset}: only {len(samples)} rendered frames; need at least 4")
+    fit = [s for i, s in enumerate(samples) if i % 2 == 0]
+    test = [s for i, s in enumerate(samples) if i % 2 == 1]
+    sigma_guess = packaged_sigma_model(detector.name, detector.landmark_sets)
+
+    def targets(group):
+        points, valid = [], []
+        for s in group:
+            weight = 1.0 / np.maximum(np.nan_to_num(sigma_guess(s["confidence"], s["region_scale"]), nan=1.0), 1e-3)
+            p, views = triangulate(s["mean"], s["visible"], s["cameras"], weight)
+            points.append(p)
+            valid.append(views >= 2)
+        return np.stack(points), np.stack(valid)
+
+    fit_points, fit_valid = targets(fit)
+    fit_vertices = np.stack([s["vertices"] for s in fit])
+    results = {"frames": {"fit": len(fit), "test": len(test)}, "embedding_residual_mm": {}, "pixel_error": {}}
+    sets = {}
+    for (name, _), part in zip(detector.landmark_sets, detector.region_slices):
+        sets[name], residual = embed_landmarks(name, detector.set_labels(name), fit_vertices, fit_points[:, part],
+                                               fit_valid[:, part])
+        test_points, test_valid = targets(test)
+        test_vertices = np.stack([s["vertices"] for s in test])
+        predicted = (test_vertices[:, sets[name].vertex_indices] * sets[name].weights[None, :, :, None]).sum(2)
+        held = np.linalg.norm(predicted - test_points[:, part], axis=-1)[test_valid[:, part]]
+        results["embedding_residual_mm"][name] = {
+            "landmarks_embedded": int(np.isfinite(residual).sum()), "of": int(part.stop - part.start),
+            "median_fit_mm": float(np.nanmedian(residual) * 1000) if np.isfinite(residual).any() else None,
+            "median_test_mm": float(np.median(held) * 1000) if held.size else None}
+    # Ground-truth 2D of every landmark in every view: the embedded point of the true mesh, projected.
+    def ground_truth(group):
+        errors, occluded = [], []
+        for s in group:
+            gt = np.concatenate([(s["vertices"][sets[n].vertex_indices] * sets[n].weights[..., None]).sum(1)
+                                 for n, _ in detector.landmark_sets])
+            pixels = s["cameras"].project(torch.as_tensor(gt)[None].expand(len(s["cameras"]), -1, -1)).pixels.numpy()
+            main = np.concatenate([sets[n].vertex_indices[np.arange(len(sets[n])), sets[n].weights.argmax(1)]
+                                   for n, _ in detector.landmark_sets])
+            errors.append(np.where(s["visible"][..., None], s["mean"] - pixels, np.nan))
+            occluded.append(~s["vertex_visible"][:, main])
+        return np.concatenate(errors), np.concatenate(occluded)
+
+    fit_error, _ = ground_truth(fit)
+    test_error, test_occluded = ground_truth(test)
+    confidence = lambda group: np.concatenate([s["confidence"] for s in group])  # noqa: E731
+    scale = lambda group: np.concatenate([s["region_scale"] for s in group])  # noqa: E731
+    detected = lambda group: np.concatenate([s["visible"] for s in group])  # noqa: E731
+    for (name, _), part in zip(detector.landmark_sets, detector.region_slices):
+        e = np.linalg.norm(test_error[:, part], axis=-1)
+        d = detected(test)[:, part]
+        row = {"detected_fraction": float(d.mean())}
+        for label, mask in (("visible", d & ~test_occluded[:, part]), ("occluded", d & test_occluded[:, part])):
+            row[f"median_px_{label}"] = float(np.median(e[mask])) if mask.any() else None
+            row[f"count_{label}"] = int(mask.sum())
+        results["pixel_error"][name] = row
+    sigma = fit_sigma_model(detector.landmark_sets, confidence(fit), scale(fit), fit_error, detected(fit),
+                            source=f"synthetic renders ({args.dataset.name}, {len(fit)} frames x 4 views), "
+                                   "benchmarks/observe_synthetic.py")
+    results["sigma_test"] = calibration_report(sigma, confidence(test), scale(test), test_error, detected(test))
+    results["sigma_shipped_before_on_test"] = calibration_report(sigma_guess, confidence(test), scale(test),
+                                                                 test_error, detected(test))
+    print(json.dumps(results, indent=1))
+    if args.write:
+        for name, landmark_set in sets.items():
+            landmark_set.save(ROOT / "src" / "holocap" / "data" / "landmarks" / f"{name}.npz")
+        print("wrote src/holocap/data/landmarks/mediapipe_*.npz")
+
+
+if __name__ == "__main__":
+    main()
