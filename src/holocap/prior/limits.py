@@ -4,8 +4,8 @@ Limits are per joint and per axis-angle component (the model's world-aligned res
 [low, high]. ``joint_limit_energy`` is the squared distance outside the box, summed: zero inside,
 quadratic outside, finite gradients everywhere.
 
-* Body joints CMU drives: the component-wise range of the mocap library (both mirror copies),
-  widened by ``BODY_MARGIN`` radians each side.
+* Body joints CMU drives: the component-wise 0.5-99.5 % range of the mocap library (both mirror
+  copies; the extreme 0.5 % are retargeting or mocap glitches), widened by ``BODY_MARGIN`` radians.
 * Body joints CMU never moves (the split twist bones, pelvis bones, 28 toe bones): anatomical
   allowances around the rest pose, ``SPLIT_BONE_RANGE`` (twist bones and split spine/neck/shoulder
   bones), ``PELVIS_RANGE``, ``TOE_RANGE``.
@@ -18,6 +18,7 @@ from __future__ import annotations
 import torch
 
 BODY_MARGIN = 0.15
+BODY_QUANTILE = 0.005  # mocap glitches (flipped heads, hyperextended knees) fall outside
 HAND_MARGIN = 0.1
 SPLIT_BONE_RANGE = 0.35
 PELVIS_RANGE = 0.1
@@ -28,8 +29,8 @@ GENERIC_RANGE = 3.2  # used only when no limits file can be read: effectively no
 def body_limits_from_library(body_labels: list[str], body_pose: torch.Tensor,
                              driven: set[str]) -> tuple[torch.Tensor, torch.Tensor]:
     """(63, 3) low and high for every body joint from a pose library (N, 63, 3)."""
-    low = body_pose.amin(dim=0) - BODY_MARGIN
-    high = body_pose.amax(dim=0) + BODY_MARGIN
+    low = torch.quantile(body_pose.double(), BODY_QUANTILE, dim=0) - BODY_MARGIN
+    high = torch.quantile(body_pose.double(), 1.0 - BODY_QUANTILE, dim=0) + BODY_MARGIN
     for index, label in enumerate(body_labels):
         if label in driven:
             continue

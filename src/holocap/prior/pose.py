@@ -114,8 +114,8 @@ class PosePrior(torch.nn.Module):
         joints = len(skeleton.modelled)
         local = roma.special_gramschmidt(q[:, :6 * joints].reshape(count, joints, 2, 3).transpose(-1, -2))
         body_pose = torch.zeros(count, len(skeleton.bones) - 1, 3)
-        for j, segment in enumerate(skeleton.segments):
-            body_pose[:, segment[0] - 1] = roma.rotmat_to_rotvec(local[:, j])
+        for j, name in enumerate(skeleton.modelled):  # on the bone CMU drives; the split bones stay at rest
+            body_pose[:, skeleton.bones.index(name) - 1] = roma.rotmat_to_rotvec(local[:, j])
         # The root: G_spine05 = R_root D_spine05, G read from q's global rotations.
         start = 6 * joints + 3 * (joints + len(skeleton.points))
         world = roma.special_gramschmidt(q[:, start:].reshape(count, joints, 2, 3).transpose(-1, -2))

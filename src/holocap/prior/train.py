@@ -51,7 +51,7 @@ def build_data(model, data_dir: str | Path, hand_count: int = 20000, held_out_fr
 # Chosen on the held-out split (docs/PRIORS.md): with ~5k body frames in 300 dimensions the body
 # flow overfits unless q is noised generously and the conditioners are small.
 BODY_CONFIG = FlowConfig(transforms=6, hidden=(64, 64), noise=0.05)
-HAND_CONFIG = FlowConfig(transforms=6, hidden=(128, 128), noise=0.01)
+HAND_CONFIG = FlowConfig(transforms=6, hidden=(64, 64), noise=0.05)
 
 
 def train_pose_prior(model, data: PriorData, epochs_body: int = 20, epochs_hand: int = 10,
@@ -73,7 +73,7 @@ def train_pose_prior(model, data: PriorData, epochs_body: int = 20, epochs_hand:
     hand = FlowDensity(hand_sk, hand_config)
     hand_history = train_flow(hand, q_hand, epochs_hand, seed=seed, q_val=q_hand_val,
                               progress=(lambda s, t, l: progress("hand", s, t, l)) if progress else None)
-    driven = {body_sk.bones[i] for segment in body_sk.segments for i in segment[:1]}
+    driven = set(body_sk.modelled)
     all_body = torch.cat([data.body_train["body_pose"], data.body_held_out["body_pose"]])
     limits = JointLimits(*body_limits_from_library(list(model.body_joint_labels), all_body, driven),
                          *hand_limits_from_library(torch.cat([data.hand_train, data.hand_held_out])))
