@@ -186,3 +186,48 @@ def test_expression_energy():
     assert torch.allclose(energy, torch.tensor([0.0 + 0.5 + 1.0 + 0.5 + 0.5**4 + 1.5 + 0.5**4]))
     energy.sum().backward()
     assert torch.isfinite(psi.grad).all()
+
+
+def test_energy_functions(model):
+    from holocap.prior.energies import joint_limit_energy, pose_energy, shape_energy
+
+    params = model.neutral_params(2, requires_grad=True)
+    total = pose_energy(params).sum() + joint_limit_energy(params).sum() + shape_energy(params)
+    total = total + expression_energy(params.expression).sum()
+    total.backward()
+    assert torch.isfinite(total) and torch.isfinite(params.body_pose.grad).all()
+
+
+def test_hand_library_is_anatomical(model):
+    from holocap.prior.hands import DIP_COUPLING, gesture_poses, sample_hand_poses
+
+    hands = sample_hand_poses(model, 500, seed=0)
+    assert hands.shape == (500, 19, 3) and torch.isfinite(hands).all()
+    labels = model.left_hand_joint_labels
+    pip, dip = hands[:, labels.index("finger3-2.L")].norm(dim=1), hands[:, labels.index("finger3-3.L")].norm(dim=1)
+    assert ((dip - DIP_COUPLING * pip).abs() < 0.25).float().mean() > 0.95  # tendon coupling
+    assert hands.norm(dim=-1).max() < 1.7  # no joint beyond ~97 degrees
+    fist, open_hand = gesture_poses(model, ["fist", "open"])
+    assert fist.norm(dim=-1).sum() > 5 * open_hand.norm(dim=-1).sum()
+
+
+def test_train_prior_command(tmp_path, model, monkeypatch):
+    from typer.testing import CliRunner
+
+    from holocap.cli import app
+
+    monkeypatch.setattr("holocap.model.HumanModel", lambda: model)  # reuse the session's model
+
+    data = shared_path("data", "cmu_bvh_samples")
+    small = tmp_path / "bvh"
+    small.mkdir()
+    for path in sorted(data.glob("*.bvh"))[:4]:
+        (small / path.name).write_bytes(path.read_bytes())
+    output = tmp_path / "priors" / "pose.pt"
+    result = CliRunner().invoke(app, ["train-prior", "--data", str(small), "-o", str(output), "--epochs-body", "1",
+                                      "--epochs-hand", "1", "--hand-poses", "100"])
+    assert result.exit_code == 0, result.output
+    assert isinstance(load_pose_prior(output, model=model), PosePrior)
+    assert (output.parent / "joint_limits.pt").is_file()
+    bad = CliRunner().invoke(app, ["train-prior", "--data", str(tmp_path / "nothing"), "-o", str(output)])
+    assert bad.exit_code != 0 and "Traceback" not in bad.output
