@@ -104,7 +104,8 @@ class BlenderScene:
     def __init__(self, faces: np.ndarray, num_vertices: int, appearance: dict, environment: dict,
                  samples: int, denoise: bool = True, threads: int = 0, distractor_appearance: dict | None = None):
         self.bpy = bpy = _import_bpy()
-        bpy.ops.wm.read_factory_settings(use_empty=True)
+        with _quiet():
+            bpy.ops.wm.read_factory_settings(use_empty=True)
         scene = self.scene = bpy.context.scene
         scene.render.engine = "CYCLES"
         cycles = scene.cycles
@@ -117,8 +118,10 @@ class BlenderScene:
                 cycles.denoiser = "OPENIMAGEDENOISE"
             except TypeError:
                 pass
-        cycles.max_bounces = 4
-        cycles.diffuse_bounces = 2
+            cycles.denoising_prefilter = "FAST"  # the accurate prefilter costs more than the path tracing
+            cycles.denoising_quality = "BALANCED"
+        cycles.max_bounces = 3
+        cycles.diffuse_bounces = 1
         cycles.glossy_bounces = 1
         cycles.transmission_bounces = 1
         cycles.transparent_max_bounces = 2
@@ -193,6 +196,7 @@ class BlenderScene:
         else:
             bsdf.inputs["Base Color"].default_value = (*tone, 1.0)
         bsdf.inputs["Roughness"].default_value = float(look.get("skin_roughness", 0.5))
+        bsdf.subsurface_method = "BURLEY"  # cheaper than random walk, fine at these sizes
         bsdf.inputs["Subsurface Weight"].default_value = float(look.get("subsurface", 0.3))
         bsdf.inputs["Subsurface Radius"].default_value = (1.0, 0.35, 0.2)
         bsdf.inputs["Subsurface Scale"].default_value = 0.01
@@ -355,7 +359,8 @@ class BlenderScene:
         self.camera.matrix_world = Matrix(camera_matrix_world(R, t).tolist())
         path = os.path.join(self._tmpdir, "view.exr")
         render.filepath = path
-        bpy.ops.render.render(write_still=True)
+        with _quiet():
+            bpy.ops.render.render(write_still=True)
         return self._read_exr(path, width, height)
 
     def _read_exr(self, path: str, width: int, height: int) -> RenderedView:
@@ -394,6 +399,31 @@ class BlenderScene:
         return RenderedView(rgb=rgb, person_alpha=get("person.V").astype(np.float32) if any(
             n.endswith("person.V") for n in channels) else get("person.X").astype(np.float32),
             depth=depth, part_scores=np.stack(scores, axis=-1).astype(np.float32))
+
+
+class _quiet:
+    """Silence Blender's per-tile log lines (written to the process's stdout/stderr descriptors)."""
+
+    def __enter__(self):
+        if os.environ.get("HOLOCAP_SYNTH_VERBOSE"):
+            self.saved = None
+            return self
+        sys.stdout.flush()
+        sys.stderr.flush()
+        self.devnull = os.open(os.devnull, os.O_WRONLY)
+        self.saved = (os.dup(1), os.dup(2))
+        os.dup2(self.devnull, 1)
+        os.dup2(self.devnull, 2)
+        return self
+
+    def __exit__(self, *exc):
+        if self.saved is None:
+            return False
+        os.dup2(self.saved[0], 1)
+        os.dup2(self.saved[1], 2)
+        for fd in (*self.saved, self.devnull):
+            os.close(fd)
+        return False
 
 
 def _look_matrix(position: np.ndarray, target: np.ndarray) -> "object":

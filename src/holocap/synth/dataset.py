@@ -238,6 +238,11 @@ def generate(out: Path, num_scenes: int, config: SceneConfig, seed: int = 0, ray
                 "config": config.to_json(), "part_labels": PART_LABELS,
                 "scenes": [scene_name(i) for i in range(num_scenes)],
                 "layout": "scene_NNNNN/{scene.json,cameras.json,params.npz,frames/FFFFFF{.npz,.done,_camC.png,_camC.npz}}"}
+    if ray_address is not None:
+        try:
+            import ray  # noqa: F401
+        except ImportError as exc:
+            raise SynthError("--ray needs Ray, which is not installed: pip install 'ray[default]==2.40.0'") from exc
     _check_manifest(out, manifest)
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "manifest.json", manifest)

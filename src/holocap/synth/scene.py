@@ -19,7 +19,7 @@ import torch
 from scipy.spatial.transform import Rotation, Slerp
 
 from holocap.model import HumanModel, HumanParams
-from holocap.synth.regions import MeshRegions
+from holocap.synth.regions import PART_LABELS, MeshRegions
 
 REPO_ROOT = Path(__file__).resolve().parents[3]
 DEFAULT_MOTION_DIR = REPO_ROOT.parent / "shared" / "data" / "cmu_bvh_samples"
@@ -60,6 +60,7 @@ class SceneConfig:
     distractor_probability: float = 0.3
     camera_jitter: bool = False
     fill: tuple[float, float] = (0.55, 0.9)  # fraction of the frame the subject's box fills
+    closeup_probability: float = 0.0  # chance that a camera frames the head and shoulders instead of the body
 
     def validate(self) -> None:
         if self.num_views < 1 or self.num_views > 8:
@@ -93,7 +94,8 @@ class SceneConfig:
                 "samples": self.samples, "aspect": self.aspect, "denoise": self.denoise,
                 "motion_files": None if self.motion_files is None else [str(p) for p in self.motion_files],
                 "max_occluders": self.max_occluders, "distractor_probability": self.distractor_probability,
-                "camera_jitter": self.camera_jitter, "fill": list(self.fill)}
+                "camera_jitter": self.camera_jitter, "fill": list(self.fill),
+                "closeup_probability": self.closeup_probability}
 
 
 @dataclass
@@ -427,18 +429,19 @@ def _look_at(centre: np.ndarray, target: np.ndarray, roll: float) -> tuple[np.nd
     return R, -R @ centre
 
 
-def sample_rig(vertices: np.ndarray, config: SceneConfig, rng: np.random.Generator
+def sample_rig(vertices: np.ndarray, config: SceneConfig, rng: np.random.Generator,
+               head_mask: np.ndarray | None = None, face_forward: np.ndarray | None = None
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
     """1–8 cameras framing the subject over the whole sequence: random focal length (20–85 mm
     full-frame equivalent), orientation of the frame, azimuth, elevation, distance and roll.
+    With ``config.closeup_probability`` a camera frames the head and shoulders (``head_mask``
+    vertices) from within 60° of the face's forward direction (``face_forward``) instead.
 
     Returns K (C,3,3), R (F,C,3,3), t (F,C,3), image_size (C,2), info.
     """
     F = vertices.shape[0]
     C = config.num_views
-    points = vertices[:, :: max(1, vertices.shape[1] // 2000)].reshape(-1, 3)
-    lo, hi = points.min(0), points.max(0)
-    target0 = (lo + hi) / 2
+    body_points = vertices[:, :: max(1, vertices.shape[1] // 2000)].reshape(-1, 3)
     base_azimuth = rng.uniform(0, 2 * math.pi)
     ring = rng.random() < 0.5
     K = np.zeros((C, 3, 3))
@@ -456,13 +459,19 @@ def sample_rig(vertices: np.ndarray, config: SceneConfig, rng: np.random.Generat
         f = focal_mm / FULL_FRAME_DIAGONAL_MM * math.hypot(width, height)
         K[c] = [[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1]]
         sizes[c] = (width, height)
+        closeup = head_mask is not None and rng.random() < config.closeup_probability
+        points = vertices[:, head_mask].reshape(-1, 3) if closeup else body_points
+        lo, hi = points.min(0), points.max(0)
+        target0 = (lo + hi) / 2
         azimuth = base_azimuth + (2 * math.pi * c / C + rng.normal(0, 0.2) if ring else rng.uniform(0, 2 * math.pi))
+        if closeup and face_forward is not None:
+            azimuth = math.atan2(face_forward[0], face_forward[2]) + rng.uniform(-0.6, 0.6)
         elevation = rng.uniform(math.radians(-8), math.radians(30))
         roll = rng.normal(0, math.radians(2))
         target = target0 + rng.normal(0, 0.05, 3) * (hi - lo)
         direction = np.array([math.cos(elevation) * math.sin(azimuth), math.sin(elevation),
                               math.cos(elevation) * math.cos(azimuth)])
-        fill = rng.uniform(*config.fill)
+        fill = rng.uniform(*config.fill) * (0.8 if closeup else 1.0)
         distance = 3.0
         for _ in range(6):
             Rc, tc = _look_at(target + distance * direction, target, roll)
@@ -482,6 +491,7 @@ def sample_rig(vertices: np.ndarray, config: SceneConfig, rng: np.random.Generat
         for frame in range(F):
             R[frame, c], t[frame, c] = Rc, -Rc @ centre
         cams.append({"focal_mm_equivalent": round(focal_mm, 2), "aspect": aspect_kind,
+                     "framing": "closeup" if closeup else "body",
                      "distance_m": round(float(distance), 3), "centre": [round(float(x), 4) for x in centre]})
         if config.camera_jitter and F > 1:
             rotation = np.cumsum(rng.normal(0, math.radians(0.15), (F, 3)), axis=0)
@@ -565,12 +575,22 @@ def _person(model, config, streams, num_frames):
     return params, vertices, fps, {**identity_info, **motion_info, **hand_info, **face_info}
 
 
+def face_forward(vertices: np.ndarray, regions: MeshRegions) -> np.ndarray:
+    """The face's forward direction (unit, world) for one frame's vertices: from the centre of the
+    head's vertices to the centre of the eyeballs."""
+    head = regions.vertex_part == PART_LABELS.index("head")
+    forward = vertices[regions.is_eye].mean(0) - vertices[head].mean(0)
+    return forward / np.linalg.norm(forward)
+
+
 def sample_scene(model: HumanModel, regions: MeshRegions, seed: int, config: SceneConfig) -> SceneSpec:
     """Sample one scene; the same (seed, config) always gives the same scene."""
     config.validate()
     streams = _streams(seed)
     params, vertices, fps, info = _person(model, config, streams, config.num_frames)
-    K, R, t, sizes, rig_info = sample_rig(vertices, config, streams["cameras"])
+    head_mask = np.isin(regions.vertex_part, [PART_LABELS.index("head"), PART_LABELS.index("neck")])
+    K, R, t, sizes, rig_info = sample_rig(vertices, config, streams["cameras"], head_mask,
+                                          face_forward(vertices[0], regions))
     centres = np.einsum("cji,cj->ci", R[0], -t[0])
     distractor_params = distractor_appearance = None
     distractor_box = None
