@@ -87,6 +87,27 @@ def main() -> None:
         print(f"  held-out poses                     {summary(hand_held)}")
         print(f"  random within joint limits         {summary(hand_rand)}")
         print(f"  train poses, one joint 0.3 rad beyond its limit {summary(hand_flip)}")
+    # Fitter-readiness: minimise E_pose alone (L-BFGS, strong Wolfe) from random poses within limits.
+    start = simple.sample_body(32, generator)
+    body_pose = start["body_pose"].clone().requires_grad_(True)
+    orient = start["global_orient"].clone().requires_grad_(True)
+    optimiser = torch.optim.LBFGS([body_pose, orient], max_iter=100, line_search_fn="strong_wolfe")
+
+    def closure():
+        optimiser.zero_grad()
+        energy = prior.energy(model.neutral_params(32).replace(global_orient=orient, body_pose=body_pose)).sum()
+        energy.backward()
+        return energy
+
+    started = time.perf_counter()
+    for _ in range(3):
+        optimiser.step(closure)
+    with torch.no_grad():
+        before = prior.body_log_prob(**start)
+        after = prior.body_log_prob(orient, body_pose)
+    print(f"L-BFGS on E_pose alone, 32 random poses within limits, 3 x 100 iterations "
+          f"({time.perf_counter() - started:.1f} s): median log p {before.median():.1f} -> {after.median():.1f} "
+          f"(min {after.min():.1f}), finite: {bool(torch.isfinite(body_pose).all())}")
     frames = 100
     params = model.neutral_params(frames).replace(
         global_orient=data.body_held_out["global_orient"][:frames].clone().requires_grad_(True),

@@ -231,3 +231,22 @@ def test_train_prior_command(tmp_path, model, monkeypatch):
     assert (output.parent / "joint_limits.pt").is_file()
     bad = CliRunner().invoke(app, ["train-prior", "--data", str(tmp_path / "nothing"), "-o", str(output)])
     assert bad.exit_code != 0 and "Traceback" not in bad.output
+
+
+def test_minimising_the_pose_energy_gives_likely_poses(prior, model):
+    start = JointLimitPrior(prior.limits).sample_body(4, torch.Generator().manual_seed(1))
+    body_pose = start["body_pose"].clone().requires_grad_(True)
+    optimiser = torch.optim.LBFGS([body_pose], max_iter=60, line_search_fn="strong_wolfe")
+
+    def closure():
+        optimiser.zero_grad()
+        energy = prior.energy(model.neutral_params(4).replace(body_pose=body_pose)).sum()
+        energy.backward()
+        return energy
+
+    optimiser.step(closure)
+    with torch.no_grad():
+        before = prior.body_log_prob(start["global_orient"], start["body_pose"])
+        after = prior.body_log_prob(start["global_orient"], body_pose)
+    assert torch.isfinite(body_pose).all()
+    assert (after > before + 500).all() and after.median() > 200
