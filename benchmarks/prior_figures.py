@@ -53,7 +53,7 @@ def draw_mesh(ax, vertices: np.ndarray, faces: np.ndarray, azimuth: float = 0.0,
     tri, normals = tri[order], normals[order]
     shade = np.clip(normals @ (np.array(light) / np.linalg.norm(light)), 0, 1) * 0.7 + 0.3
     colours = np.stack([0.85 * shade, 0.72 * shade, 0.62 * shade], axis=1)
-    ax.add_collection(PolyCollection(tri[:, :, :2], facecolors=colours, edgecolors="none"))
+    ax.add_collection(PolyCollection(tri[:, :, :2], facecolors=colours, edgecolors=colours, linewidths=0.2))
     ax.set_xlim(tri[:, :, 0].min(), tri[:, :, 0].max())
     ax.set_ylim(tri[:, :, 1].min(), tri[:, :, 1].max())
     ax.set_aspect("equal")
