@@ -8,8 +8,8 @@ resumably). Scenes are split in two: even scenes **fit** (the embedding: each la
 from the views that saw it, then ``embed_landmarks`` over frames; and the σ model), odd scenes
 **test**: ground-truth 2D landmarks are the embedded points of the true mesh, projected with the
 exact cameras; a landmark counts as occluded when the mesh vertex with the largest weight is not
-visible in that view. ``--write`` ships the embedding as src/holocap/data/landmarks/mediapipe_*.npz
-and the σ model as src/holocap/data/observe/sigma_mediapipe_holistic.npz.
+visible in that view. ``--write`` refits the embedding on every frame and ships it as
+src/holocap/data/landmarks/mediapipe_*.npz (the σ model is reported, not shipped, here).
 """
 
 from __future__ import annotations
@@ -24,7 +24,9 @@ import torch
 
 from holocap.camera import Cameras
 from holocap.observe import MediaPipeHolistic, SigmaModel, calibration_report, fit_sigma_model
-from holocap.observe.embedding import embed_landmarks, triangulate
+from holocap.observe.detector import FrameDetection
+from holocap.observe.embedding import embed_landmarks, triangulate_robust
+from holocap.observe.mediapipe_holistic import swap_sides
 from holocap.observe.sigma import packaged_sigma_model
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -40,6 +42,7 @@ def load_frames(dataset: Path):
                 names = [str(n) for n in data["camera_names"]]
                 K, R, t, size = data["K"], data["R"], data["t"], data["image_size"]
                 vertices = data["vertices"].astype(np.float64)
+                body_joints = data["body_joints"].astype(np.float64)
             images, visible = [], []
             for c in range(len(names)):
                 stem = scene / "frames" / f"{frame_file.stem}_cam{c}"
@@ -48,7 +51,7 @@ def load_frames(dataset: Path):
                     visible.append(view["visible"].astype(bool))
             cameras = Cameras(names, torch.as_tensor(K), torch.zeros(len(names), 4, dtype=torch.float64),
                               torch.as_tensor(R), torch.as_tensor(t), torch.as_tensor(size))
-            yield f"{scene.name}/{frame_file.stem}", images, cameras, vertices, np.stack(visible)
+            yield f"{scene.name}/{frame_file.stem}", images, cameras, vertices, np.stack(visible), body_joints
 
 
 def detect_all(dataset: Path, detector: MediaPipeHolistic) -> list[dict]:
@@ -56,7 +59,7 @@ def detect_all(dataset: Path, detector: MediaPipeHolistic) -> list[dict]:
     samples = []
     tracker = detector.open_track(video=False)
     stored = dict(np.load(cache, allow_pickle=False)) if cache.exists() else {}
-    for name, images, cameras, vertices, visible in load_frames(dataset):
+    for name, images, cameras, vertices, visible, body_joints in load_frames(dataset):
         key = name.replace("/", "__")
         if f"{key}__mean" in stored:
             arrays = {k: stored[f"{key}__{k}"] for k in ("mean", "confidence", "visible", "region_scale")}
@@ -66,9 +69,42 @@ def detect_all(dataset: Path, detector: MediaPipeHolistic) -> list[dict]:
                                                                                   "region_scale")}
             stored.update({f"{key}__{k}": v for k, v in arrays.items()})
             np.savez(cache, **stored)
-        samples.append({"name": name, "cameras": cameras, "vertices": vertices, "vertex_visible": visible, **arrays})
+        samples.append({"name": name, "cameras": cameras, "vertices": vertices, "vertex_visible": visible,
+                        "body_joints": body_joints, **arrays})
     tracker.close()
     return samples
+
+
+# MediaPipe body landmark → the benchmark joint (holocap.model.body_joints order) it sits near.
+MEDIAPIPE_TO_JOINT = {11: "left_shoulder", 12: "right_shoulder", 13: "left_elbow", 14: "right_elbow",
+                      15: "left_wrist", 16: "right_wrist", 23: "left_hip", 24: "right_hip", 25: "left_knee",
+                      26: "right_knee", 27: "left_ankle", 28: "right_ankle"}
+
+
+def side_corrected(sample: dict) -> tuple[dict, int]:
+    """The sample's detections with each view's left/right labelling chosen to match the ground-truth
+    joints (MediaPipe flips sides on single images, mostly in views from behind): for the embedding
+    only; accuracy and σ are measured on the raw detections."""
+    from holocap.model.body_joints import JOINT_BONES
+
+    names = list(JOINT_BONES)
+    index = list(MEDIAPIPE_TO_JOINT)
+    joints = sample["body_joints"][[names.index(MEDIAPIPE_TO_JOINT[i]) for i in index]]
+    cameras = sample["cameras"]
+    truth = cameras.project(torch.as_tensor(joints)[None].expand(len(cameras), -1, -1)).pixels.numpy()
+    out = {k: v.copy() for k, v in sample.items() if k in ("mean", "confidence", "visible", "region_scale")}
+    flips = 0
+    for c in range(len(cameras)):
+        detection = FrameDetection(out["mean"][c], out["confidence"][c], out["visible"][c], out["region_scale"][c],
+                                   np.zeros((33, 3), np.float32))
+        swapped = swap_sides(detection)
+        straight = np.nansum(np.linalg.norm(detection.mean[index] - truth[c], axis=-1))
+        crossed = np.nansum(np.linalg.norm(swapped.mean[index] - truth[c], axis=-1))
+        if crossed < straight:
+            flips += 1
+            for key in out:
+                out[key][c] = getattr(swapped, key)
+    return {**sample, **out}, flips
 
 
 def main() -> None:
@@ -93,30 +129,38 @@ def main() -> None:
     test = [s for i, s in enumerate(samples) if i % 2 == 1]
     sigma_guess = packaged_sigma_model(detector.name, detector.landmark_sets)
 
+    flips = 0
+
     def targets(group):
+        nonlocal flips
         points, valid = [], []
         for s in group:
+            s, flipped = side_corrected(s)
+            flips += flipped
             weight = 1.0 / np.maximum(np.nan_to_num(sigma_guess(s["confidence"], s["region_scale"]), nan=1.0), 1e-3)
-            p, views = triangulate(s["mean"], s["visible"], s["cameras"], weight)
+            # Views must agree to within 8 % of the landmark's region size (at least 4 px).
+            tolerance = np.maximum(4.0, 0.08 * np.nan_to_num(s["region_scale"], nan=0.0)[:, sigma_guess.set_index])
+            p, kept = triangulate_robust(s["mean"], s["visible"], s["cameras"], weight, tolerance)
             points.append(p)
-            valid.append(views >= 2)
+            valid.append(np.isfinite(p).all(-1) & (kept.sum(0) >= 2))
         return np.stack(points), np.stack(valid)
 
     fit_points, fit_valid = targets(fit)
     fit_vertices = np.stack([s["vertices"] for s in fit])
-    results = {"frames": {"fit": len(fit), "test": len(test)}, "embedding_residual_mm": {}, "pixel_error": {}}
+    test_points, test_valid = targets(test)
+    test_vertices = np.stack([s["vertices"] for s in test])
+    results = {"frames": {"fit": len(fit), "test": len(test)}, "views_side_corrected": None, "embedding_residual_mm": {}, "pixel_error": {}}
     sets = {}
     for (name, _), part in zip(detector.landmark_sets, detector.region_slices):
         sets[name], residual = embed_landmarks(name, detector.set_labels(name), fit_vertices, fit_points[:, part],
                                                fit_valid[:, part])
-        test_points, test_valid = targets(test)
-        test_vertices = np.stack([s["vertices"] for s in test])
         predicted = (test_vertices[:, sets[name].vertex_indices] * sets[name].weights[None, :, :, None]).sum(2)
         held = np.linalg.norm(predicted - test_points[:, part], axis=-1)[test_valid[:, part]]
         results["embedding_residual_mm"][name] = {
             "landmarks_embedded": int(np.isfinite(residual).sum()), "of": int(part.stop - part.start),
             "median_fit_mm": float(np.nanmedian(residual) * 1000) if np.isfinite(residual).any() else None,
             "median_test_mm": float(np.median(held) * 1000) if held.size else None}
+    results["views_side_corrected"] = f"{flips} view-frames (all triangulations)"
     # Ground-truth 2D of every landmark in every view: the embedded point of the true mesh, projected.
     def ground_truth(group):
         errors, occluded = [], []
@@ -150,9 +194,17 @@ def main() -> None:
     results["sigma_shipped_before_on_test"] = calibration_report(sigma_guess, confidence(test), scale(test),
                                                                  test_error, detected(test))
     print(json.dumps(results, indent=1))
-    if args.write:
-        for name, landmark_set in sets.items():
+    if args.write:  # the shipped embedding uses every frame (fit and test)
+        all_points, all_valid = targets(samples)
+        all_vertices = np.stack([s["vertices"] for s in samples])
+        shipped = {}
+        for (name, _), part in zip(detector.landmark_sets, detector.region_slices):
+            landmark_set, residual = embed_landmarks(name, detector.set_labels(name), all_vertices,
+                                                     all_points[:, part], all_valid[:, part])
             landmark_set.save(ROOT / "src" / "holocap" / "data" / "landmarks" / f"{name}.npz")
+            shipped[name] = {"embedded": int(np.isfinite(residual).sum()),
+                             "median_mm": float(np.nanmedian(residual) * 1000) if np.isfinite(residual).any() else None}
+        print(json.dumps({"shipped_embedding_all_frames": shipped}, indent=1))
         print("wrote src/holocap/data/landmarks/mediapipe_*.npz")
 
 

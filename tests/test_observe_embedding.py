@@ -120,3 +120,21 @@ def test_embed_detector_runs_the_whole_chain_with_a_detector_that_sees_the_truth
         fitted = (bodies[:, sets[name].vertex_indices] * sets[name].weights[None, :, :, None]).sum(2)
         assert np.linalg.norm(fitted - truth[:, part], axis=-1).max() < 0.003
         assert np.nanmax(residuals[name]) < 0.003
+
+
+def test_robust_triangulation_drops_an_outlier_view_and_rejects_inconsistent_points():
+    from holocap.observe.embedding import triangulate_robust
+
+    rng = np.random.default_rng(4)
+    cameras = ring_cameras()
+    points = rng.uniform(-0.5, 0.5, (20, 3))
+    pixels = cameras.project(torch.as_tensor(points)[None].expand(4, -1, -1)).pixels.numpy()
+    pixels = pixels + rng.normal(0, 0.5, pixels.shape)
+    pixels[2, :5] += 150.0                                  # one view wrong on the first five points
+    visible = np.ones((4, 20), bool)
+    visible[2:, 19] = False                                 # the last point: two views only...
+    pixels[1, 19] += 100.0                                  # ...that disagree
+    estimate, kept = triangulate_robust(pixels, visible, cameras, tolerance=5.0)
+    assert not kept[2, :5].any() and kept[:, 5:19].all()
+    assert np.abs(estimate[:19] - points[:19]).max() < 0.01
+    assert np.isnan(estimate[19]).all()

@@ -143,3 +143,45 @@ def embed_detector(detector, samples, sigma_model=None, min_views: int = 2, cand
         sets[name], residuals[name] = embed_landmarks(name, labels, vertices, targets[:, part], valid[:, part],
                                                       candidates=candidates)
     return sets, residuals
+
+
+def triangulate_robust(pixels: np.ndarray, visible: np.ndarray, cameras, weights: np.ndarray | None = None,
+                       tolerance: np.ndarray | float = 10.0, rounds: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """``triangulate``, then drop the worst view of each point while its reprojection error exceeds
+    ``tolerance`` (pixels; scalar or (C, N)) and ≥ 3 views remain; points whose remaining views
+    still disagree by more than ``tolerance`` come back NaN.
+
+    Returns:
+        points (N, 3), and the (C, N) bool mask of the views kept.
+    """
+    import torch
+
+    visible = np.asarray(visible, bool) & np.isfinite(pixels).all(-1)
+    tolerance = np.broadcast_to(np.asarray(tolerance, np.float64), visible.shape)
+    count = visible.shape[0]
+    kept = visible.copy()
+    points = np.full((visible.shape[1], 3), np.nan)
+    for _ in range(rounds + 1):
+        points, views = triangulate(pixels, kept, cameras, weights)
+        good = np.isfinite(points).all(-1)
+        projected = np.full(pixels.shape, np.nan)
+        if good.any():
+            projected[:, good] = cameras.project(
+                torch.as_tensor(points[good], dtype=cameras.K.dtype)[None].expand(count, -1, -1)).pixels.numpy()
+        error = np.where(kept, np.linalg.norm(projected - pixels, axis=-1), -np.inf)
+        excess = np.nan_to_num(error / tolerance, nan=np.inf, neginf=-np.inf)
+        worst = np.argmax(excess, axis=0)
+        bad = (excess[worst, np.arange(len(worst))] > 1.0) & (views >= 3)
+        if not bad.any():
+            break
+        kept[worst[bad], np.nonzero(bad)[0]] = False
+    points, views = triangulate(pixels, kept, cameras, weights)
+    good = np.isfinite(points).all(-1)
+    if good.any():
+        projected = cameras.project(
+            torch.as_tensor(points[good], dtype=cameras.K.dtype)[None].expand(count, -1, -1)).pixels.numpy()
+        error = np.where(kept[:, good], np.linalg.norm(projected - pixels[:, good], axis=-1), 0.0)
+        inconsistent = (error > tolerance[:, good]).any(0)
+        index = np.nonzero(good)[0][inconsistent]
+        points[index] = np.nan
+    return points, kept
