@@ -208,5 +208,49 @@ def train_prior(
         typer.echo(f"wrote {shape_output}")
 
 
+def embedded_sample_videos() -> list[Path]:
+    """The four videos of the embedded Pose2Sim demo (BSD-3-Clause, see its LICENSE)."""
+    from importlib import resources
+
+    folder = resources.files("holocap") / "data" / "samples" / "pose2sim_demo" / "videos"
+    return sorted(Path(str(path)) for path in folder.iterdir() if path.name.endswith(".mp4"))
+
+
+@app.command()
+def capture(
+    inputs: list[Path] = typer.Argument(None, help="One video, image folder or image per camera "
+                                                   "(default: the embedded 4-camera sample)."),
+    out: Path = typer.Option(Path("out/capture"), "-o", "--out", help="Folder for the results."),
+    height: float = typer.Option(None, min=0.5, max=2.5, help="The subject's height in metres, if known."),
+    iterations: int = typer.Option(30, min=1, help="L-BFGS iterations per stage (the body stage gets twice)."),
+) -> None:
+    """Capture the person: observe, initialise, calibrate, fit, and write OUT/ (docs/FORMAT.md).
+
+    No calibration is needed: cameras come from the person. Detections are cached, so a re-run
+    after an interruption resumes.
+    """
+    from holocap.fit.capture import CaptureError, CaptureOptions, capture_inputs
+    from holocap.io import InputError
+    from holocap.model import LandmarkSetError
+
+    inputs = inputs or embedded_sample_videos()
+    try:
+        result = capture_inputs(inputs, out, CaptureOptions(iterations=iterations, height=height))
+    except (InputError, CaptureError, LandmarkSetError) as error:
+        typer.echo(f"error: {error}", err=True)
+        raise typer.Exit(1)
+    except KeyboardInterrupt:
+        typer.echo("interrupted: detections so far are cached; run the same command again to resume", err=True)
+        raise typer.Exit(130)
+    summary = result.summary
+    typer.echo(f"captured {summary['frames']} frames from {len(summary['cameras'])} camera(s) "
+               f"in {summary['timings_s']['total']:.1f} s; height {summary['height_m']:.2f} m")
+    for name, error in summary["reprojection_error_px"].items():
+        typer.echo(f"  {name}: median reprojection error {error:.1f} px" if error is not None else f"  {name}: unseen")
+    for warning in summary["warnings"]:
+        typer.echo(f"warning: {warning}", err=True)
+    typer.echo(f"wrote {out / 'capture.npz'}, {out / 'cameras.json'}, {out / 'summary.json'}")
+
+
 if __name__ == "__main__":
     app()

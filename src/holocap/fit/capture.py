@@ -349,3 +349,45 @@ def _quality(fit: SequenceFit, observations: Observations, robust_scale: float |
     seen_fraction = visible.mean(axis=2).max(axis=1)
     confidence = np.nan_to_num(within) * seen_fraction
     return np.where(visible.any(-1), errors, np.nan), confidence
+
+
+def default_priors() -> dict[str, Prior]:
+    """The shipped priors (holocap.prior): RealNVP pose flow (joint limits if its file is
+    unreadable), GMM shape prior, expression L1 + quartic barrier."""
+    from holocap.prior.energies import expression_energy, pose_energy, shape_energy
+
+    return {
+        "pose": lambda params: pose_energy(params).sum(),
+        "shape": shape_energy,
+        "expression": lambda params: expression_energy(params.expression).sum(),
+    }
+
+
+def capture_inputs(inputs: list[Path], out: Path, options: CaptureOptions | None = None,
+                   model: HumanModel | None = None, progress: bool = True) -> Capture:
+    """The main job: observe every input (one camera each), fit, and write ``out/``.
+
+    Writes ``observations.npz`` as soon as detection is done (detections are also cached per
+    input, so an interrupted run resumes), then ``capture.npz``, ``cameras.json`` and
+    ``summary.json``.
+    """
+    from holocap.io import open_source
+    from holocap.observe import observe
+
+    out = Path(out)
+    sources = [open_source(path) for path in inputs]  # bad paths fail before any work
+    observe_start = time.perf_counter()
+    observations, report = observe(inputs, progress=progress)
+    observe_seconds = time.perf_counter() - observe_start
+    out.mkdir(parents=True, exist_ok=True)
+    observations.save(out / "observations.npz")
+    model = model or HumanModel()
+    image_sizes = np.array([source.size for source in sources])
+    capture = fit_observations(model, observations, image_sizes, priors=default_priors(), options=options,
+                               progress=(lambda stage: logger.info("stage %s", stage)) if progress else None)
+    capture.summary["timings_s"] = {"observe": observe_seconds, **capture.summary["timings_s"]}
+    capture.summary["timings_s"]["total"] += observe_seconds
+    capture.summary["observe"] = report.lines()
+    capture.summary["inputs"] = [str(path) for path in inputs]
+    capture.save(out, labels=model.param_labels)
+    return capture
