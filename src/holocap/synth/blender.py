@@ -386,9 +386,9 @@ class BlenderScene:
             raise KeyError(f"channel {suffix} not in the render ({sorted(channels)})")
 
         linear = np.stack([get("Combined.R"), get("Combined.G"), get("Combined.B")], axis=-1)
-        # Auto-exposure, like a camera: the 97th luminance percentile maps to the scene's key.
+        # Auto-exposure, like a camera: the 99th luminance percentile maps to the scene's key.
         luminance = linear @ np.array([0.2126, 0.7152, 0.0722])
-        exposure = float(np.clip(self.exposure_key / max(float(np.percentile(luminance, 97)), 1e-4), 0.02, 50.0))
+        exposure = float(np.clip(self.exposure_key / max(float(np.percentile(luminance, 99)), 1e-4), 0.02, 50.0))
         rgb = (_srgb(linear * exposure) * 255.0 + 0.5).astype(np.uint8)
         depth = get("Depth.Z").astype(np.float32)
         depth = np.where(depth > 1e9, np.inf, depth)

@@ -114,14 +114,14 @@ def mesh_regions(model) -> MeshRegions:
     eye_y, eye_z = rest[is_eye, 1].mean(), rest[is_eye, 2].max()
     x, y, z = rest[:, 0], rest[:, 1], rest[:, 2]
     head = vertex_part == PART_LABELS.index("head")
-    brows = head & ~is_eye & (y > eye_y + 0.012) & (y < eye_y + 0.026) & (np.abs(x) > 0.012) & (np.abs(x) < 0.058) \
-        & (z > eye_z - 0.03)
+    brows = head & ~is_eye & (y > eye_y + 0.014) & (y < eye_y + 0.024) & (np.abs(x) > 0.012) & (np.abs(x) < 0.052) \
+        & (z > eye_z - 0.015)
     expression_labels = model.expression_labels
     lips = np.zeros(len(rest), dtype=bool)
     if "mouthPucker" in expression_labels:
         pucker = model.expression_blendshapes[expression_labels.index("mouthPucker")].detach().double().numpy()
         moved = np.linalg.norm(pucker, axis=1)
-        lips = head & (moved > 0.55 * moved.max()) & (y < eye_y - 0.04)
+        lips = head & (moved > 0.7 * moved.max()) & (y < eye_y - 0.04)
     return MeshRegions(vertex_part=vertex_part, face_part=_face_majority(vertex_part, faces), vertex_bone=dominant,
                        eye_dir=eye_dir, is_eye=is_eye, brows=brows, lips=lips, rest_vertices=rest,
                        bone_labels=list(labels), faces=faces)

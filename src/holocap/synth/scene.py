@@ -139,9 +139,9 @@ def sample_identity(model: HumanModel, rng: np.random.Generator) -> tuple[HumanP
         body_shape[index] = float(phenotype[label][0].clamp(0, 1))
     n_local = body_shape.shape[0] - len(model.phenotype_labels)
     body_shape[len(model.phenotype_labels):] = torch.as_tensor(
-        np.clip(rng.normal(0, 0.15, n_local), -1, 1), dtype=model.dtype)
-    face_shape = torch.as_tensor(np.clip(rng.normal(0, 0.3, params.face_shape.shape[0]), -1, 1), dtype=model.dtype)
-    hand_shape = torch.as_tensor(np.clip(rng.normal(0, 0.2, params.hand_shape.shape[0]), -1, 1), dtype=model.dtype)
+        np.clip(rng.normal(0, 0.1, n_local), -1, 1), dtype=model.dtype)
+    face_shape = torch.as_tensor(np.clip(rng.normal(0, 0.12, params.face_shape.shape[0]), -1, 1), dtype=model.dtype)
+    hand_shape = torch.as_tensor(np.clip(rng.normal(0, 0.12, params.hand_shape.shape[0]), -1, 1), dtype=model.dtype)
     info = {"age_years": round(float(morphological_age[0]), 2),
             "phenotypes": {label: round(float(body_shape[i]), 4) for i, label in enumerate(model.phenotype_labels)}}
     return params.replace(body_shape=body_shape, face_shape=face_shape, hand_shape=hand_shape), info
@@ -464,9 +464,10 @@ def sample_rig(vertices: np.ndarray, config: SceneConfig, rng: np.random.Generat
         lo, hi = points.min(0), points.max(0)
         target0 = (lo + hi) / 2
         azimuth = base_azimuth + (2 * math.pi * c / C + rng.normal(0, 0.2) if ring else rng.uniform(0, 2 * math.pi))
+        elevation = rng.uniform(math.radians(-8), math.radians(30))
         if closeup and face_forward is not None:
             azimuth = math.atan2(face_forward[0], face_forward[2]) + rng.uniform(-0.6, 0.6)
-        elevation = rng.uniform(math.radians(-8), math.radians(30))
+            elevation = math.asin(float(np.clip(face_forward[1], -0.5, 0.5))) + rng.uniform(-0.15, 0.15)
         roll = rng.normal(0, math.radians(2))
         target = target0 + rng.normal(0, 0.05, 3) * (hi - lo)
         direction = np.array([math.cos(elevation) * math.sin(azimuth), math.sin(elevation),
@@ -554,7 +555,7 @@ def sample_environment(vertices: np.ndarray, camera_centres: np.ndarray, config:
                 break
     return {"sun": sun, "sky_strength": float(rng.uniform(0.1, 1.0)), "area_lights": area_lights,
             "planes": planes, "occluders": occluders, "render_seed": int(rng.integers(2**31)),
-            "exposure_key": float(rng.uniform(0.75, 0.95))}
+            "exposure_key": float(rng.uniform(0.6, 0.85))}
 
 
 # --------------------------------------------------------------------------- the whole scene
@@ -576,11 +577,15 @@ def _person(model, config, streams, num_frames):
 
 
 def face_forward(vertices: np.ndarray, regions: MeshRegions) -> np.ndarray:
-    """The face's forward direction (unit, world) for one frame's vertices: from the centre of the
-    head's vertices to the centre of the eyeballs."""
+    """The face's forward direction (unit, world) for one frame's vertices: the rest pose's +z turned
+    by the best rigid fit (Kabsch) of the head's vertices from the rest pose to this frame."""
     head = regions.vertex_part == PART_LABELS.index("head")
-    forward = vertices[regions.is_eye].mean(0) - vertices[head].mean(0)
-    return forward / np.linalg.norm(forward)
+    rest = regions.rest_vertices[head]
+    posed = np.asarray(vertices, dtype=np.float64)[head]
+    a, b = rest - rest.mean(0), posed - posed.mean(0)
+    u, _, vt = np.linalg.svd(b.T @ a)
+    rotation = u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))]) @ vt
+    return rotation @ np.array([0.0, 0.0, 1.0])
 
 
 def sample_scene(model: HumanModel, regions: MeshRegions, seed: int, config: SceneConfig) -> SceneSpec:

@@ -1,0 +1,42 @@
+"""The fixed-seed synthetic benchmark set used by the capture benchmarks (generated, not committed).
+
+    .venv/bin/python benchmarks/synthetic/make_benchmark_set.py --out data/synth_benchmark
+
+Default: 8 sequences x 4 views x 60 frames at 540p (short side 540: 960x540 landscape or 540x960
+portrait views), 16 samples with denoising, seed 20260101 — varied people (Anny's population
+distribution), CMU motions (mirrored copies too), rigs, lighting and occluders; hand-held camera
+shake off so that cameras are static per sequence, as calibrated capture rigs are. It is exactly
+``holocap synth --out OUT --scenes 8 --views 4 --frames 60 --res 540 --samples 16 --seed 20260101``:
+rerunning resumes, so it can be built over several sessions (or spread with ``--ray``).
+About 8 * 60 * 4 views * ~6-10 s on a 2-core machine: build it on a bigger one or with Ray.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+BENCHMARK = {"scenes": 8, "views": 4, "frames": 60, "res": 540, "samples": 16, "seed": 20260101}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", type=Path, default=Path("data/synth_benchmark"))
+    parser.add_argument("--ray", default=None, help="Ray address ('local' starts one)")
+    parser.add_argument("--quick", action="store_true", help="a 2 x 2 x 4 frames, 128 px preview with the same seed")
+    args = parser.parse_args()
+
+    from holocap.synth import SceneConfig, generate
+
+    spec = dict(BENCHMARK)
+    if args.quick:
+        spec.update(scenes=2, views=2, frames=4, res=128, samples=4)
+    config = SceneConfig(num_views=spec["views"], num_frames=spec["frames"], resolution=spec["res"],
+                         samples=spec["samples"])
+    report = generate(args.out, spec["scenes"], config, seed=spec["seed"], ray_address=args.ray)
+    print(f"{args.out}: {report.rendered_frames} frames rendered, {report.skipped_frames} already there, "
+          f"{report.wall_seconds:.0f} s")
+
+
+if __name__ == "__main__":
+    main()
