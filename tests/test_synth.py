@@ -248,5 +248,15 @@ def test_resume_keeps_finished_frames(dataset, model, tmp_path):
     assert frame_done_path(scene_dir, 1).exists()
     # A finished dataset renders nothing; other settings in the same folder are refused.
     assert generate(copy, 1, tiny_config(), seed=SEED, progress=False, model=model).rendered_frames == 0
-    with pytest.raises(SynthError, match="different"):
+    with pytest.raises(SynthError, match="other settings"):
         generate(copy, 1, tiny_config(samples=4), seed=SEED, progress=False, model=model)
+
+
+def test_hand_held_jitter_moves_cameras_a_little(model, regions):
+    spec = sample_scene(model, regions, 8, tiny_config(num_views=2, num_frames=4, camera_jitter=True))
+    for c in range(2):
+        for frame in range(4):
+            R = spec.R[frame, c]
+            np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-9)
+        angle = np.degrees(np.arccos(np.clip((np.trace(spec.R[3, c] @ spec.R[0, c].T) - 1) / 2, -1, 1)))
+        assert 0.0 < angle < 3.0

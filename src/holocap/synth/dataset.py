@@ -194,10 +194,14 @@ def _check_manifest(out: Path, manifest: dict) -> None:
         raise SynthError(f"{path}: not a readable manifest ({exc})") from exc
     if existing.get("format") != DATASET_FORMAT:
         raise SynthError(f"{path}: not a holocap synthetic dataset (format {existing.get('format')!r})")
-    for key in ("seed", "config"):
-        if existing.get(key) != manifest[key]:
-            raise SynthError(f"{out} holds a dataset made with a different {key} ({existing.get(key)} here, "
-                             f"{manifest[key]} requested): choose another --out or the same settings to resume")
+    if existing.get("seed") != manifest["seed"]:
+        raise SynthError(f"{out} holds a dataset made with seed {existing.get('seed')}, not {manifest['seed']}: "
+                         "choose another --out or the same settings to resume")
+    old, new = existing.get("config") or {}, manifest["config"]
+    changed = [f"{key} {old.get(key)!r} -> {new[key]!r}" for key in new if old.get(key) != new[key]]
+    if changed:
+        raise SynthError(f"{out} holds a dataset made with other settings ({', '.join(changed)}): "
+                         "choose another --out or the same settings to resume")
     if existing.get("num_scenes", 0) > manifest["num_scenes"]:
         manifest["num_scenes"] = existing["num_scenes"]
 
