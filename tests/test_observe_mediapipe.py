@@ -80,3 +80,19 @@ def test_a_left_right_flip_between_frames_is_detected_and_undone():
     np.testing.assert_array_equal(flipped.mean[RIGHT_HAND], previous.mean[LEFT_HAND])
     np.testing.assert_array_equal(swap_sides(flipped).mean, previous.mean)
     np.testing.assert_array_equal(flipped.mean[15], previous.mean[16])
+
+
+def test_shipped_embedding_matches_the_detector_sets_and_the_mesh(model):
+    from holocap.model import packaged_landmark_set
+
+    for name, count in MediaPipeHolistic.landmark_sets:
+        landmark_set = packaged_landmark_set(name)
+        assert len(landmark_set) == count and landmark_set.labels == set_labels(name)
+        assert landmark_set.num_vertices == model.num_vertices
+    with torch.no_grad():
+        out = model(model.neutral_params(1), vertices=False,
+                    landmark_sets=[packaged_landmark_set(n) for n, _ in MediaPipeHolistic.landmark_sets])
+    body = out.landmarks["mediapipe_body"][0].numpy()
+    # The subject's left is +x in the model frame; the nose is above the shoulders, ankles near the floor.
+    assert body[11, 0] > body[12, 0] and body[15, 0] > body[16, 0]
+    assert body[0, 1] > body[11, 1] > body[23, 1] > body[27, 1]
