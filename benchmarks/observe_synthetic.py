@@ -1,10 +1,12 @@
 """MediaPipe Holistic on synthetic renders with exact ground truth: landmark embedding on the mesh,
 pixel accuracy by visibility, and σ calibration.
 
-    .venv/bin/python benchmarks/observe_synthetic.py DATASET [--make N_SCENES] [--res 512] [--write]
+    .venv/bin/python benchmarks/observe_synthetic.py DATASET [--make N_SCENES] [--res 384] [--write]
 
-DATASET is a holocap.synth dataset (``--make N`` renders N one-frame, 4-view scenes into it first,
-resumably). Scenes are split in two: even scenes **fit** (the embedding: each landmark triangulated
+DATASET is a holocap.synth dataset (``--make N`` renders N one-frame, 4-view portrait scenes into it
+first, resumably: seed 0, Cycles 8 samples, no occluders or distractors, 40 % head-and-shoulders
+close-up cameras so faces are large enough for the face model). The figures in docs/BENCHMARKS.md
+are from ``--make 24 --write`` (about 40 s per frame on the 2-core machine). Scenes are split in two: even scenes **fit** (the embedding: each landmark triangulated
 from the views that saw it, then ``embed_landmarks`` over frames; and the σ model), odd scenes
 **test**: ground-truth 2D landmarks are the embedded points of the true mesh, projected with the
 exact cameras; a landmark counts as occluded when the mesh vertex with the largest weight is not
@@ -111,15 +113,15 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("dataset", type=Path)
     parser.add_argument("--make", type=int, default=0, help="render this many scenes first (holocap.synth)")
-    parser.add_argument("--res", type=int, default=512)
+    parser.add_argument("--res", type=int, default=384)
     parser.add_argument("--write", action="store_true")
     args = parser.parse_args()
     if args.make:
         from holocap.synth.dataset import generate
         from holocap.synth.scene import SceneConfig
 
-        config = SceneConfig(num_views=4, num_frames=1, resolution=args.res, samples=16, aspect="portrait",
-                             distractor_probability=0.0, max_occluders=0)
+        config = SceneConfig(num_views=4, num_frames=1, resolution=args.res, samples=8, aspect="portrait",
+                             distractor_probability=0.0, max_occluders=0, closeup_probability=0.4)
         print(generate(args.dataset, args.make, config, seed=0))
     detector = MediaPipeHolistic()
     samples = detect_all(args.dataset, detector)
