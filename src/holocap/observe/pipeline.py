@@ -224,8 +224,11 @@ def observe(inputs, detector: LandmarkDetector | None = None, sigma_model: Sigma
     expected = [len(range(start, min(source.frame_count, stop if stop is not None else source.frame_count), stride))
                 for source in sources]
     root = (Path(cache_dir) if cache_dir is not None else cache_root() / "observe") if cache else None
-    caches = [_CameraCache(root / _cache_key(source_fingerprint(path), detector, start, stop, stride, video)
-                           if root is not None else None) for path in inputs]
+    # The key uses the effective range, so --stop 100 on a 100-frame video shares the full run's cache.
+    caches = [_CameraCache(root / _cache_key(source_fingerprint(path), detector, start,
+                                             min(source.frame_count, stop if stop is not None else source.frame_count),
+                                             stride, video)
+                           if root is not None else None) for path, source in zip(inputs, sources)]
     cached = [c.load() for c in caches]
     reports = [CameraReport(name, str(path), count) for name, path, count in zip(names, inputs, expected)]
     bar = None
