@@ -5,7 +5,10 @@
 For every view image of a dataset made by ``holocap synth`` (take one with ``--closeups 0.3`` so that
 some faces are big): body rate = pose found in the frames that frame the whole body; face rate =
 face mesh found in the frames whose face is frontal (within 45° of the camera axis, from the ground
-truth) and at least 100 px tall (projected head vertices). Optionally writes a contact sheet.
+truth), at least 100 px tall (projected head vertices) and not hidden (at least 60% of the face's
+front vertices visible by the ground-truth flags: an arm or a box in front of the face is not a
+frontal face); the rate without the visibility condition is reported too. Optionally writes a
+contact sheet.
 """
 
 from __future__ import annotations
@@ -35,6 +38,9 @@ def main() -> None:
 
     regions = mesh_regions(HumanModel())
     head = regions.vertex_part == PART_LABELS.index("head")
+    eye_z = regions.rest_vertices[regions.is_eye, 2].max()
+    face_front = head & ~regions.is_eye & (regions.rest_vertices[:, 2] > eye_z - 0.03) \
+        & (regions.rest_vertices[:, 1] < regions.rest_vertices[regions.is_eye, 1].mean() + 0.05)
     holistic = mp.solutions.holistic.Holistic(static_image_mode=True, model_complexity=1)
     rows, thumbs = [], []
     for scene_dir in sorted(args.dataset.glob("scene_*")):
@@ -59,6 +65,7 @@ def main() -> None:
                 result = holistic.process(cv2.cvtColor(image, cv2.COLOR_BGR2RGB))
                 rows.append({"image": str(png.relative_to(args.dataset)), "framing": framing[cam],
                              "face_px": round(face_px, 1), "face_angle_deg": round(angle, 1),
+                             "face_visible": round(float(view["visible"][face_front].mean()), 3),
                              "body": result.pose_landmarks is not None, "face": result.face_landmarks is not None})
                 if len(thumbs) < args.sheet_count:
                     thumbs.append(image)
@@ -69,13 +76,17 @@ def main() -> None:
         if len(rows) >= args.max_images:
             break
     body_rows = [r for r in rows if r["framing"] == "body"]
-    face_rows = [r for r in rows if r["face_px"] >= 100 and r["face_angle_deg"] <= 45]
+    frontal_rows = [r for r in rows if r["face_px"] >= 100 and r["face_angle_deg"] <= 45]
+    face_rows = [r for r in frontal_rows if r["face_visible"] >= 0.6]
     summary = {
         "images": len(rows),
         "full_body_images": len(body_rows),
         "body_found_rate": round(float(np.mean([r["body"] for r in body_rows])), 3) if body_rows else None,
-        "frontal_faces_100px": len(face_rows),
+        "frontal_unhidden_faces_100px": len(face_rows),
         "face_found_rate": round(float(np.mean([r["face"] for r in face_rows])), 3) if face_rows else None,
+        "frontal_faces_100px_incl_hidden": len(frontal_rows),
+        "face_found_rate_incl_hidden": round(float(np.mean([r["face"] for r in frontal_rows])), 3)
+        if frontal_rows else None,
         "body_found_rate_all_images": round(float(np.mean([r["body"] for r in rows])), 3) if rows else None,
     }
     print(json.dumps(summary, indent=1))
