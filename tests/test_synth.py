@@ -260,3 +260,11 @@ def test_hand_held_jitter_moves_cameras_a_little(model, regions):
             np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-9)
         angle = np.degrees(np.arccos(np.clip((np.trace(spec.R[3, c] @ spec.R[0, c].T) - 1) / 2, -1, 1)))
         assert 0.0 < angle < 3.0
+
+
+def test_ray_spreads_scenes_over_a_local_instance(model, tmp_path):
+    pytest.importorskip("ray")
+    config = tiny_config(num_views=1, num_frames=1, resolution=48, samples=1)
+    report = generate(tmp_path / "ray", 2, config, seed=1, ray_address="local", progress=False)
+    assert report.rendered_frames == 2
+    assert all(frame_done_path(tmp_path / "ray" / scene_name(i), 0).exists() for i in range(2))

@@ -386,9 +386,14 @@ class BlenderScene:
             raise KeyError(f"channel {suffix} not in the render ({sorted(channels)})")
 
         linear = np.stack([get("Combined.R"), get("Combined.G"), get("Combined.B")], axis=-1)
-        # Auto-exposure, like a camera: the 99th luminance percentile maps to the scene's key.
+        # Auto-exposure with subject metering, like a camera: the geometric mean of the subject's 95th
+        # and the whole image's 99th luminance percentiles maps to the scene's key.
         luminance = linear @ np.array([0.2126, 0.7152, 0.0722])
-        exposure = float(np.clip(self.exposure_key / max(float(np.percentile(luminance, 99)), 1e-4), 0.02, 50.0))
+        reference = max(float(np.percentile(luminance, 99)), 1e-4)
+        alpha = get("person.X") if any(n.endswith("person.X") for n in channels) else None
+        if alpha is not None and (alpha > 0.5).sum() >= 50:
+            reference = float(np.sqrt(reference * max(float(np.percentile(luminance[alpha > 0.5], 95)), 1e-4)))
+        exposure = float(np.clip(self.exposure_key / reference, 0.02, 50.0))
         rgb = (_srgb(linear * exposure) * 255.0 + 0.5).astype(np.uint8)
         depth = get("Depth.Z").astype(np.float32)
         depth = np.where(depth > 1e9, np.inf, depth)
