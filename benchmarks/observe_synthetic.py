@@ -6,7 +6,7 @@ pixel accuracy by visibility, and σ calibration.
 DATASET is a holocap.synth dataset (``--make N`` renders N one-frame, 4-view portrait scenes into it
 first, resumably: seed 0, Cycles 8 samples, no occluders or distractors, 40 % head-and-shoulders
 close-up cameras so faces are large enough for the face model). The figures in docs/BENCHMARKS.md
-are from ``--make 24 --write`` (about 40 s per frame on the 2-core machine). Scenes are split in two: even scenes **fit** (the embedding: each landmark triangulated
+are from ``--make 48 --write`` (about 40 s per frame on the 2-core machine). Scenes are split in two: even scenes **fit** (the embedding: each landmark triangulated
 from the views that saw it, then ``embed_landmarks`` over frames; and the σ model), odd scenes
 **test**: ground-truth 2D landmarks are the embedded points of the true mesh, projected with the
 exact cameras; a landmark counts as occluded when the mesh vertex with the largest weight is not
