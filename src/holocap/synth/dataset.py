@@ -202,8 +202,9 @@ def _check_manifest(out: Path, manifest: dict) -> None:
     if changed:
         raise SynthError(f"{out} holds a dataset made with other settings ({', '.join(changed)}): "
                          "choose another --out or the same settings to resume")
-    if existing.get("num_scenes", 0) > manifest["num_scenes"]:
-        manifest["num_scenes"] = existing["num_scenes"]
+    if existing.get("num_scenes", 0) > manifest["num_scenes"]:  # a shorter rerun keeps the longer listing
+        manifest["num_scenes"] = int(existing["num_scenes"])
+        manifest["scenes"] = [scene_name(i) for i in range(manifest["num_scenes"])]
 
 
 def scene_is_done(scene_dir: Path, num_frames: int) -> bool:
