@@ -14,6 +14,9 @@ import numpy as np
 
 from holocap.observe import Observations
 
+# Below this normalised cross-correlation the motion signals do not agree enough to trust a lag.
+MIN_CORRELATION = 0.5
+
 
 def motion_signal(pixels: np.ndarray, visible: np.ndarray) -> np.ndarray:
     """(F,) speed of the visible landmarks between frames, in body sizes per frame.
@@ -64,13 +67,18 @@ def estimate_time_offsets(observations: Observations, set_name: str, fps: float,
     rows = observations.set_slice(set_name)
     signals = [motion_signal(observations.mean[:, camera, rows], observations.visible[:, camera, rows])
                for camera in range(len(observations.camera_names))]
-    max_lag = max(1, int(round(max_offset_s * fps)))
+    # Never search lags that leave less than half the sequence overlapping.
+    max_lag = max(1, min(int(round(max_offset_s * fps)), len(signals[reference]) // 4))
     offsets, scores = np.zeros(len(signals)), np.ones(len(signals))
     for camera, signal in enumerate(signals):
         if camera == reference:
             continue
         lag, scores[camera] = estimate_offset_frames(signals[reference], signal, max_lag)
-        # This camera sees at its frame f + lag what the reference sees at f: its clock runs
-        # `lag` frames ahead, so its times are brought to the common clock by subtracting it.
+        if scores[camera] < MIN_CORRELATION or abs(lag) >= max_lag - 0.5:
+            # A weak or boundary peak says the motion does not determine the offset: assume none.
+            offsets[camera] = 0.0
+            continue
+        # This camera sees at its frame f + lag what the reference sees at f, so its frame
+        # times are brought to the common clock by subtracting the lag.
         offsets[camera] = -lag / fps
     return offsets, scores

@@ -1,0 +1,100 @@
+"""Real-data benchmark: calibration-free capture of the Pose2Sim demo vs its Qualisys calibration.
+
+    .venv/bin/python benchmarks/capture_pose2sim.py [--out out/pose2sim] [--reuse]
+
+Runs ``holocap capture`` on the 4 demo videos without their calibration (``--reuse`` reads an
+existing OUT/ instead), then compares with the Qualisys calibration
+(``../shared/data/pose2sim_demo/Calib.qca.txt``, or the embedded copy):
+
+* cameras after a similarity alignment of the estimated camera centres onto the true ones:
+  rotation error (deg), camera-centre error (% of the mean camera distance to the volume
+  centre), focal error (%);
+* 3D body: the fitted MediaPipe body landmarks vs the triangulation of the same detections
+  with the Qualisys cameras, after a similarity alignment (MPJPE, mm);
+* time per stage, from summary.json.
+Goals (issue 5): rotation ≤ 2°, centre ≤ 3 %, focal ≤ 3 %, whole capture ≤ 60 s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import roma
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+os.environ.setdefault("HOLOCAP_CACHE_DIR", str(REPO / ".cache"))
+
+from holocap.camera import load_qualisys_calibration, umeyama  # noqa: E402
+from holocap.fit.capture import Capture, CaptureOptions, capture_inputs  # noqa: E402
+from holocap.model import HumanModel, packaged_landmark_set  # noqa: E402
+from holocap.observe import Observations  # noqa: E402
+from holocap.observe.embedding import triangulate_robust  # noqa: E402
+
+SAMPLE = Path(str(resources.files("holocap") / "data" / "samples" / "pose2sim_demo"))
+
+
+def camera_errors(estimated, reference) -> dict:
+    """Similarity-align estimated camera centres onto the reference ones, then compare."""
+    scale, rotation, translation = umeyama(estimated.centers.double(), reference.centers.double())
+    aligned = estimated.transform_world(rotation, translation, scale)
+    rotation_error = np.degrees(roma.rotmat_geodesic_distance(aligned.R.double(), reference.R.double()).numpy())
+    volume_centre = reference.centers.double().mean(0)  # cameras surround the volume
+    distance = (reference.centers.double() - volume_centre).norm(dim=-1).mean()
+    centre_error = ((aligned.centers.double() - reference.centers.double()).norm(dim=-1) / distance * 100).numpy()
+    focal_error = ((estimated.focal.double() / reference.focal.double() - 1) * 100).numpy()
+    return {"rotation_deg": rotation_error.tolist(), "centre_percent": centre_error.tolist(),
+            "focal_percent": focal_error.tolist(), "similarity_scale": float(scale)}
+
+
+def body_error(model, capture: Capture, observations: Observations, reference_cameras) -> float:
+    """MPJPE (mm) of the fitted body landmarks vs triangulation with the reference calibration."""
+    body = packaged_landmark_set("mediapipe_body")
+    rows = observations.set_slice("mediapipe_body")
+    order = [observations.camera_names.index(name) for name in capture.cameras.names]
+    cameras = reference_cameras.select([reference_cameras.names.index(name) for name in capture.cameras.names])
+    pixels = observations.mean[:, order][:, :, rows]
+    visible = observations.visible[:, order][:, :, rows]
+    points = np.stack([triangulate_robust(pixels[f], visible[f], cameras)[0] for f in range(len(pixels))])
+    with torch.no_grad():
+        fitted = model(capture.params, landmark_sets=[body], vertices=False).landmarks["mediapipe_body"]
+    fitted = fitted.double().numpy()
+    mask = np.isfinite(points).all(-1)
+    target = torch.as_tensor(points[mask])
+    scale, rotation, translation = umeyama(torch.as_tensor(fitted[mask]), target)
+    aligned = scale * torch.as_tensor(fitted[mask]) @ rotation.T + translation
+    return float((aligned - target).norm(dim=-1).mean() * 1000)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=REPO / "out" / "pose2sim")
+    parser.add_argument("--reuse", action="store_true", help="read OUT/ instead of capturing again")
+    parser.add_argument("--iterations", type=int, default=30)
+    arguments = parser.parse_args()
+    videos = sorted((SAMPLE / "videos").glob("*.mp4"))
+    model = HumanModel()
+    if not arguments.reuse:
+        capture_inputs(videos, arguments.out, CaptureOptions(iterations=arguments.iterations), model=model)
+    capture = Capture.load(arguments.out)
+    observations = Observations.load(arguments.out / "observations.npz")
+    # The videos are named cam01..cam04; the calibration's cameras are in the same order.
+    reference = load_qualisys_calibration(SAMPLE / "Calib.qca.txt")
+    reference = type(reference)([path.stem for path in videos], reference.K, reference.dist, reference.R,
+                                reference.t, reference.image_size, reference.time_offset)
+    selected = reference.select([reference.names.index(name) for name in capture.cameras.names])
+    result = {"cameras": camera_errors(capture.cameras, selected),
+              "body_mpjpe_mm": body_error(model, capture, observations, reference),
+              "timings_s": capture.summary["timings_s"],
+              "reprojection_error_px": capture.summary["reprojection_error_px"],
+              "time_offsets_s": capture.summary["time_offsets_s"]}
+    print(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()
