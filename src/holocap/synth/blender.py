@@ -17,8 +17,10 @@ a principal point elsewhere becomes ``shift_x = ((w-1)/2 - cx) / max(w, h)``,
 from __future__ import annotations
 
 import os
+import shutil
 import sys
 import tempfile
+import weakref
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -160,6 +162,7 @@ class BlenderScene:
         scene.collection.objects.link(self.camera)
         scene.camera = self.camera
         self._tmpdir = tempfile.mkdtemp(prefix="holocap_synth_")
+        weakref.finalize(self, shutil.rmtree, self._tmpdir, True)
 
     # ------------------------------------------------------------------ materials
     def _material(self, name: str, aov: bool, part_attribute: bool = True):
@@ -361,7 +364,10 @@ class BlenderScene:
         render.filepath = path
         with _quiet():
             bpy.ops.render.render(write_still=True)
-        return self._read_exr(path, width, height)
+        try:
+            return self._read_exr(path, width, height)
+        finally:
+            Path(path).unlink(missing_ok=True)
 
     def _read_exr(self, path: str, width: int, height: int) -> RenderedView:
         oiio = _oiio()
