@@ -1,0 +1,154 @@
+"""Export layer: skinned animation, glTF (Blender round trip), bad capture folders."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+import torch
+
+from holocap.camera import Cameras, default_intrinsics
+from holocap.export import ExportError, load_capture, skinned_animation
+from holocap.fit.capture import Capture
+
+FRAMES = 3
+FPS = 30.0
+
+
+def tiny_params(model):
+    generator = torch.Generator().manual_seed(7)
+    params = model.neutral_params(FRAMES)
+    angle = torch.linspace(0.0, 1.2, FRAMES)
+    global_orient = torch.stack([0.1 * angle, angle, torch.zeros(FRAMES)], dim=1)
+    return params.replace(
+        body_pose=0.25 * torch.randn(params.body_pose.shape, generator=generator),
+        left_hand_pose=0.2 * torch.randn(params.left_hand_pose.shape, generator=generator),
+        global_orient=global_orient, transl=torch.tensor([[0.3, 0.95, -0.2]]).repeat(FRAMES, 1),
+        expression=0.6 * torch.rand(params.expression.shape, generator=generator),
+        tongue=0.2 * torch.randn(params.tongue.shape, generator=generator),
+        eye_pose=0.2 * torch.randn(params.eye_pose.shape, generator=generator),
+        face_shape=0.5 * torch.rand(params.face_shape.shape, generator=generator) - 0.25)
+
+
+def tiny_cameras() -> Cameras:
+    """Two 160x120 views 3 m in front of and beside the origin, looking at the body's middle."""
+    K = torch.stack([default_intrinsics(160, 120)] * 2).double()
+    front = torch.diag(torch.tensor([1.0, -1.0, -1.0], dtype=torch.float64))
+    side = torch.tensor([[0.0, 0.0, -1.0], [0.0, -1.0, 0.0], [-1.0, 0.0, 0.0]], dtype=torch.float64)
+    centres = torch.tensor([[0.3, 1.0, 3.0], [3.3, 1.0, -0.2]], dtype=torch.float64)
+    R = torch.stack([front, side])
+    t = -(R @ centres[..., None])[..., 0]
+    return Cameras(names=["front", "side"], K=K, dist=torch.zeros(2, 4, dtype=torch.float64), R=R, t=t,
+                   image_size=torch.tensor([[160, 120]] * 2), time_offset=torch.zeros(2, dtype=torch.float64))
+
+
+@pytest.fixture(scope="module")
+def capture_folder(tmp_path_factory, model):
+    folder = tmp_path_factory.mktemp("capture")
+    capture = Capture(params=tiny_params(model), cameras=tiny_cameras().to(dtype=torch.float32),
+                      frame_confidence=np.array([0.9, 0.4, 0.8], dtype=np.float32),
+                      reprojection_error_px=np.array([[1.0, 2.0], [3.0, np.nan], [1.5, 2.5]], dtype=np.float32),
+                      timestamps=10.0 + np.arange(FRAMES) / FPS, summary={"frames": FRAMES, "warnings": []})
+    capture.save(folder, labels=model.param_labels)
+    return folder
+
+
+@pytest.fixture(scope="module")
+def posed_vertices(model, capture_folder):
+    with torch.no_grad():
+        return model(load_capture(capture_folder).params).vertices.double().numpy()
+
+
+def test_skinned_animation_plays_back_holocap_vertices(model, capture_folder, posed_vertices):
+    capture = load_capture(capture_folder)
+    animation = skinned_animation(model, capture.params, capture.timestamps)
+    np.testing.assert_allclose(animation.times, np.arange(FRAMES) / FPS, atol=1e-9)
+    for frame in range(FRAMES):
+        assert np.abs(animation.posed_vertices(frame) - posed_vertices[frame]).max() < 1e-5
+    # Bones that expressions do not move keep holocap's own bone frames.
+    posed = model(capture.params, vertices=False).joint_transforms.double().numpy()
+    head = model.bone_labels.index("head")
+    np.testing.assert_allclose(animation.world_matrices[:, head], posed[:, head], atol=1e-5)
+
+
+BLENDER_SCRIPT = textwrap.dedent("""
+    import json, sys
+    import numpy as np
+    import bpy
+
+    path, times = sys.argv[1], json.loads(sys.argv[2])
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    bpy.ops.import_scene.gltf(filepath=path)
+    scene = bpy.context.scene
+    fps = scene.render.fps / scene.render.fps_base
+    meshes = [o for o in scene.objects if o.type == "MESH" and o.data.shape_keys is not None]
+    mesh = meshes[0]
+    result = {"shape_keys": [k.name for k in mesh.data.shape_keys.key_blocks], "frames": []}
+    for time in times:
+        frame = time * fps
+        scene.frame_set(int(np.floor(frame)), subframe=float(frame - np.floor(frame)))
+        evaluated = mesh.evaluated_get(bpy.context.evaluated_depsgraph_get())
+        data = evaluated.to_mesh()
+        points = np.empty(len(data.vertices) * 3)
+        data.vertices.foreach_get("co", points)
+        matrix = np.array(evaluated.matrix_world)
+        points = points.reshape(-1, 3) @ matrix[:3, :3].T + matrix[:3, 3]
+        evaluated.to_mesh_clear()
+        result["frames"].append(points.tolist())
+    print("RESULT" + json.dumps(result))
+""")
+
+
+def test_glb_blender_round_trip(model, capture_folder, posed_vertices, tmp_path):
+    from holocap.export.gltf import write_glb
+
+    capture = load_capture(capture_folder)
+    animation = skinned_animation(model, capture.params, capture.timestamps)
+    path = write_glb(animation, tmp_path / "capture.glb")
+    script = tmp_path / "import_glb.py"
+    script.write_text(BLENDER_SCRIPT)
+    run = subprocess.run([sys.executable, str(script), str(path), json.dumps(animation.times.tolist())],
+                         capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr[-2000:]
+    result = json.loads(run.stdout.split("RESULT", 1)[1])
+    assert result["shape_keys"][1:] == model.expression_labels  # key 0 is Blender's Basis
+    for frame, points in enumerate(result["frames"]):
+        points = np.asarray(points)
+        # Blender's importer turns glTF's y up into z up: (x, y, z)_glTF → (x, -z, y)_Blender.
+        gltf = np.stack([points[:, 0], points[:, 2], -points[:, 1]], axis=1)
+        assert gltf.shape == posed_vertices[frame].shape
+        error = np.abs(gltf - posed_vertices[frame]).max()
+        assert error < 1e-3, f"frame {frame}: {error * 1000:.2f} mm"
+
+
+def test_load_capture_errors(capture_folder, tmp_path):
+    with pytest.raises(ExportError, match="no such capture folder"):
+        load_capture(tmp_path / "nowhere")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ExportError, match=r"capture\.npz: file does not exist"):
+        load_capture(tmp_path / "empty")
+    corrupt = tmp_path / "corrupt"
+    corrupt.mkdir()
+    for name in ("cameras.json", "summary.json"):
+        (corrupt / name).write_bytes((capture_folder / name).read_bytes())
+    (corrupt / "capture.npz").write_bytes(b"not a zip file")
+    with pytest.raises(ExportError, match=r"capture\.npz: not a readable \.npz"):
+        load_capture(corrupt)
+    future = tmp_path / "future"
+    future.mkdir()
+    for name in ("cameras.json", "summary.json"):
+        (future / name).write_bytes((capture_folder / name).read_bytes())
+    with np.load(capture_folder / "capture.npz") as data:
+        arrays = {key: data[key] for key in data.files}
+    arrays["version"] = np.array(2)
+    np.savez(future / "capture.npz", **arrays)
+    with pytest.raises(ExportError, match=r"field 'version' is 2.*re-run `holocap capture"):
+        load_capture(future)
+    (corrupt / "capture.npz").write_bytes((capture_folder / "capture.npz").read_bytes())
+    (corrupt / "cameras.json").write_text("{")
+    with pytest.raises(ExportError, match=r"cameras\.json"):
+        load_capture(corrupt)
