@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/holocap demo --out out/demo
+	$(BIN)/holocap capture --out out/demo
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

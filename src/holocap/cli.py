@@ -16,12 +16,12 @@ def main() -> None:
     """holocap: holistic markerless performance capture."""
 
 
-@app.command()
-def demo(out: Path = typer.Option(Path("out/demo"), help="Folder for the results.")) -> None:
+@app.command("model")
+def model_meshes(out: Path = typer.Option(Path("out/model"), help="Folder for the results.")) -> None:
     """Build the whole-human model and write its neutral and an expressive posed mesh.
 
-    Until capture lands this is the main job's stand-in: it exercises the model end to end
-    (shape, expression, gaze, tongue, pose) and writes files anyone can open.
+    Exercises the model end to end (shape, expression, gaze, tongue, pose) and writes files
+    anyone can open (.ply), with their parameters and a summary.
     """
     import torch
     import trimesh
@@ -223,6 +223,7 @@ def capture(
     out: Path = typer.Option(Path("out/capture"), "-o", "--out", help="Folder for the results."),
     height: float = typer.Option(None, min=0.5, max=2.5, help="The subject's height in metres, if known."),
     iterations: int = typer.Option(30, min=1, help="L-BFGS iterations per stage (the body stage gets twice)."),
+    stop: int = typer.Option(None, min=2, help="Use only the first STOP frames of every input."),
 ) -> None:
     """Capture the person: observe, initialise, calibrate, fit, and write OUT/ (docs/FORMAT.md).
 
@@ -235,7 +236,7 @@ def capture(
 
     inputs = inputs or embedded_sample_videos()
     try:
-        result = capture_inputs(inputs, out, CaptureOptions(iterations=iterations, height=height))
+        result = capture_inputs(inputs, out, CaptureOptions(iterations=iterations, height=height), stop=stop)
     except (InputError, CaptureError, LandmarkSetError) as error:
         typer.echo(f"error: {error}", err=True)
         raise typer.Exit(1)

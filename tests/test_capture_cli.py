@@ -1,0 +1,30 @@
+"""`holocap capture` end to end on the embedded sample (a few frames), and its bad-input messages."""
+
+from __future__ import annotations
+
+import json
+
+from typer.testing import CliRunner
+
+from holocap.cli import app, embedded_sample_videos
+from holocap.fit.capture import Capture
+
+
+def test_capture_of_the_embedded_sample_writes_the_capture_folder(tmp_path):
+    videos = embedded_sample_videos()
+    assert [video.name for video in videos] == ["cam01.mp4", "cam02.mp4", "cam03.mp4", "cam04.mp4"]
+    out = tmp_path / "capture"
+    result = CliRunner().invoke(app, ["capture", str(videos[0]), str(videos[1]), "--stop", "6",
+                                      "--iterations", "3", "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    capture = Capture.load(out)
+    assert capture.params.num_frames == 6 and capture.cameras.names == ["cam01", "cam02"]
+    summary = json.loads((out / "summary.json").read_text())
+    assert set(summary["timings_s"]) >= {"observe", "initialise", "placement", "body", "cameras", "world", "total"}
+    assert (out / "observations.npz").exists() and (out / "cameras.json").exists()
+
+
+def test_capture_of_a_missing_file_says_which(tmp_path):
+    result = CliRunner().invoke(app, ["capture", str(tmp_path / "nothere.mp4"), "-o", str(tmp_path / "out")])
+    assert result.exit_code == 1
+    assert "nothere.mp4" in result.output and "Traceback" not in result.output
