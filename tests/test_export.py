@@ -152,3 +152,50 @@ def test_load_capture_errors(capture_folder, tmp_path):
     (corrupt / "cameras.json").write_text("{")
     with pytest.raises(ExportError, match=r"cameras\.json"):
         load_capture(corrupt)
+
+
+def test_bvh_round_trip(model, capture_folder, tmp_path):
+    from holocap.export.bvh import write_bvh
+    from holocap.model.motion import read_bvh
+
+    capture = load_capture(capture_folder)
+    animation = skinned_animation(model, capture.params, capture.timestamps)
+    motion = read_bvh(write_bvh(animation, tmp_path / "capture.bvh"))
+    assert motion.num_frames == FRAMES
+    assert motion.frame_time == pytest.approx(1.0 / FPS, abs=1e-6)
+    rotations, positions = motion.forward_kinematics()
+    rows = [motion.joint_names.index(label) for label in model.bone_labels]
+    heads = animation.world_matrices[..., :3, 3]
+    error = np.linalg.norm(positions[:, rows] - heads, axis=-1).max(axis=0)  # (J,)
+    # Expressions move the rest heads of the neck and tongue bones (and so their descendants
+    # by up to a millimetre, the tongue by several), which BVH cannot carry.
+    moved = set(model.expression_moved_bones.tolist())
+    for joint, parent in enumerate(model.bone_parents):  # parents come first: descendants follow
+        if parent in moved:
+            moved.add(joint)
+    still = [j for j in range(len(model.bone_labels)) if j not in moved]
+    assert error[still].max() < 1e-4
+    assert error.max() < 0.015
+    bind_to_posed = animation.world_matrices[..., :3, :3] @ np.swapaxes(animation.bind_matrices[:, :3, :3], 1, 2)
+    assert np.abs(rotations[:, rows] - bind_to_posed).max() < 1e-5
+
+
+def test_npz_and_csv(model, capture_folder, posed_vertices, tmp_path):
+    import csv
+
+    from holocap.export.tables import write_csv, write_npz
+
+    capture = load_capture(capture_folder)
+    with np.load(write_npz(model, capture, tmp_path / "capture.npz")) as data:
+        assert str(data["format"]) == "holocap.export" and int(data["version"]) == 1
+        np.testing.assert_allclose(data["vertices"], posed_vertices, atol=1e-5)
+        assert data["body_joints"].shape == (FRAMES, 22, 3)
+        assert data["faces"].shape == tuple(model.faces.shape)
+        np.testing.assert_allclose(data["params/expression"], capture.params.expression.numpy())
+    with open(write_csv(model, capture, tmp_path / "capture.csv")) as stream:
+        rows = list(csv.DictReader(stream))
+    assert len(rows) == FRAMES
+    assert float(rows[2]["time_s"]) == pytest.approx(2.0 / FPS, abs=1e-6)
+    assert float(rows[1]["jawOpen"]) == pytest.approx(
+        float(capture.params.expression[1, model.expression_labels.index("jawOpen")]), abs=1e-4)
+    assert "head_y" in rows[0] and "pelvis_x" in rows[0]

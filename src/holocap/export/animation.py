@@ -51,6 +51,7 @@ class SkinnedAnimation:
     local_rotations: np.ndarray
     times: np.ndarray
     expression_labels: list[str]
+    bind_tails: np.ndarray | None = None
 
     @property
     def num_frames(self) -> int:
@@ -103,6 +104,12 @@ def skinned_animation(model: HumanModel, params: HumanParams, timestamps: np.nda
         quaternions[frame, flip] *= -1.0
     anny_to_model = model.anny_to_model.double().numpy()
     morph_targets = model.expression_blendshapes.double().numpy() @ anny_to_model.T
+    with torch.no_grad():
+        identity = model.identity_coefficients(params)[0]
+        tails = model.template_bone_tails + torch.einsum("k,kjd->jd", identity, model.identity_bone_tails_blendshapes)
+        root_head = model.template_bone_heads[0] + torch.einsum("k,kd->d", identity,
+                                                                model.identity_bone_heads_blendshapes[:, 0])
+    bind_tails = (tails - root_head).double().numpy() @ anny_to_model.T
     weights = model.vertex_bone_weights.double().numpy()
     weights = weights / weights.sum(axis=1, keepdims=True)
     return SkinnedAnimation(
@@ -111,4 +118,5 @@ def skinned_animation(model: HumanModel, params: HumanParams, timestamps: np.nda
         joint_weights=weights, joint_indices=model.vertex_bone_indices.long().numpy(),
         bone_labels=list(model.bone_labels), bone_parents=parents, bind_matrices=bind, world_matrices=world,
         local_translations=local[..., :3, 3], local_rotations=quaternions,
-        times=frame_times(timestamps, frames), expression_labels=list(model.expression_labels))
+        times=frame_times(timestamps, frames), expression_labels=list(model.expression_labels),
+        bind_tails=bind_tails)
