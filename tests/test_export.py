@@ -199,3 +199,21 @@ def test_npz_and_csv(model, capture_folder, posed_vertices, tmp_path):
     assert float(rows[1]["jawOpen"]) == pytest.approx(
         float(capture.params.expression[1, model.expression_labels.index("jawOpen")]), abs=1e-4)
     assert "head_y" in rows[0] and "pelvis_x" in rows[0]
+
+
+def test_export_capture_and_cli(model, capture_folder, tmp_path):
+    from typer.testing import CliRunner
+
+    from holocap.cli import app
+    from holocap.export import export_capture
+
+    for file_format in ("glb", "bvh", "csv"):
+        path = export_capture(capture_folder, file_format, tmp_path / f"out.{file_format}", model=model)
+        assert path.stat().st_size > 0 and oct(path.stat().st_mode & 0o777) == "0o644"
+    with pytest.raises(ExportError, match="one of the capture's own files"):
+        export_capture(capture_folder, "npz", capture_folder / "capture.npz", model=model)
+    runner = CliRunner()
+    result = runner.invoke(app, ["export", str(tmp_path / "missing"), "--format", "glb"])
+    assert result.exit_code == 1 and "no such capture folder" in result.output
+    result = runner.invoke(app, ["export", str(capture_folder), "--format", "fbx"])
+    assert result.exit_code == 1 and "unknown export format 'fbx'" in result.output

@@ -253,5 +253,25 @@ def capture(
     typer.echo(f"wrote {out / 'capture.npz'}, {out / 'cameras.json'}, {out / 'summary.json'}")
 
 
+@app.command("export")
+def export_command(
+    capture_folder: Path = typer.Argument(..., metavar="CAPTURE", help="A capture folder (holocap capture -o)."),
+    file_format: str = typer.Option("glb", "--format", "-f", help="glb, bvh, npz or csv."),
+    out: Path = typer.Option(None, "-o", "--out", help="Output file (default: CAPTURE/export/<name>.<format>)."),
+) -> None:
+    """Export a capture: glTF 2.0 .glb (skinned mesh, expressions), BVH, npz or CSV (docs/EXPORT.md)."""
+    import time
+
+    from holocap.export import ExportError, export_capture
+
+    start = time.perf_counter()
+    try:
+        path = export_capture(capture_folder, file_format.lower(), out)
+    except ExportError as error:
+        typer.echo(f"error: {error}", err=True)
+        raise typer.Exit(1)
+    typer.echo(f"wrote {path} ({path.stat().st_size / 1e6:.2f} MB) in {time.perf_counter() - start:.1f} s")
+
+
 if __name__ == "__main__":
     app()

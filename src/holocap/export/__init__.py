@@ -6,6 +6,7 @@ glTF 2.0 binary (``write_glb``), BVH (``write_bvh``), NumPy/CSV tables (``write_
 """
 
 from .animation import SkinnedAnimation, skinned_animation
+from .api import FORMATS, export_capture
 from .capture_files import ExportError, load_capture
 
-__all__ = ["ExportError", "SkinnedAnimation", "load_capture", "skinned_animation"]
+__all__ = ["FORMATS", "ExportError", "export_capture", "SkinnedAnimation", "load_capture", "skinned_animation"]

@@ -14,12 +14,12 @@ by which expressions move the rest heads of the neck and tongue bones (glTF carr
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from ._files import write_text_atomic
 from .animation import SkinnedAnimation
 
 EULER_ORDER = "ZXY"  # upper case: intrinsic, R = Rz · Rx · Ry, as BVH composes its channels
@@ -100,14 +100,4 @@ def bvh_text(animation: SkinnedAnimation, decimals: int = 6) -> str:
 
 def write_bvh(animation: SkinnedAnimation, path: str | os.PathLike) -> Path:
     """Write ``path`` (.bvh) atomically; returns the path."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(handle, "w") as stream:
-            stream.write(bvh_text(animation))
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
-    return path
+    return write_text_atomic(path, bvh_text(animation))

@@ -11,12 +11,12 @@ so no axis change is written. Morph targets carry the ARKit names in ``mesh.extr
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import pygltflib as gl
 
+from ._files import write_atomic
 from .animation import SkinnedAnimation
 
 INFLUENCES_PER_SET = 4
@@ -116,16 +116,7 @@ def write_glb(animation: SkinnedAnimation, path: str | os.PathLike) -> Path:
     path = Path(path)
     document, data = glb_document(animation, name=path.stem or "holocap")
     document.set_binary_blob(data)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(handle)
-    try:
-        document.save_binary(temporary)
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
-    return path
+    return write_atomic(path, document.save_binary)
 
 
 def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:

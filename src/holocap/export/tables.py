@@ -11,7 +11,6 @@ from __future__ import annotations
 import csv
 import io
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -19,8 +18,8 @@ import torch
 
 from holocap.model import HumanModel
 from holocap.model.body_joints import body_joint_set
-from holocap.npzfile import write_npz_atomic
 
+from ._files import write_npz_file, write_text_atomic
 from .animation import frame_times
 
 EXPORT_FORMAT = "holocap.export"
@@ -60,9 +59,7 @@ def export_arrays(model: HumanModel, capture, vertices: bool = True) -> dict[str
 
 
 def write_npz(model: HumanModel, capture, path: str | os.PathLike, vertices: bool = True) -> Path:
-    path = Path(path)
-    write_npz_atomic(path, export_arrays(model, capture, vertices))
-    return path
+    return write_npz_file(path, export_arrays(model, capture, vertices))
 
 
 def csv_text(model: HumanModel, capture) -> str:
@@ -90,14 +87,4 @@ def csv_text(model: HumanModel, capture) -> str:
 
 
 def write_csv(model: HumanModel, capture, path: str | os.PathLike) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(handle, "w", newline="") as stream:
-            stream.write(csv_text(model, capture))
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
-    return path
+    return write_text_atomic(path, csv_text(model, capture))

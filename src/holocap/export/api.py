@@ -1,0 +1,51 @@
+"""``export_capture``: one call from a capture folder to a file (what ``holocap export`` runs)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from .capture_files import ExportError, load_capture
+
+FORMATS = ("glb", "bvh", "npz", "csv")
+PROTECTED = ("capture.npz", "cameras.json", "summary.json", "observations.npz")
+
+
+def default_output(folder: Path, file_format: str) -> Path:
+    """``CAPTURE/export/<capture name>.<format>``: never one of the capture's own files."""
+    folder = Path(folder)
+    return folder / "export" / f"{folder.resolve().name or 'capture'}.{file_format}"
+
+
+def export_capture(folder: str | os.PathLike, file_format: str, out: str | os.PathLike | None = None,
+                   model=None) -> Path:
+    """Export the capture in ``folder`` as ``file_format`` (glb, bvh, npz, csv) to ``out``.
+
+    Raises ExportError for an unknown format, an unreadable capture folder (naming the file), or
+    an output that would overwrite one of the capture's own files.
+    """
+    if file_format not in FORMATS:
+        raise ExportError(f"unknown export format {file_format!r}: choose one of {', '.join(FORMATS)}")
+    folder = Path(folder)
+    out = Path(out) if out is not None else default_output(folder, file_format)
+    if out.resolve().parent == folder.resolve() and out.name in PROTECTED:
+        raise ExportError(f"{out}: is one of the capture's own files; choose another output with -o")
+    capture = load_capture(folder)
+    if model is None:
+        from holocap.model import HumanModel
+
+        model = HumanModel()
+    if file_format in ("glb", "bvh"):
+        from .animation import skinned_animation
+
+        animation = skinned_animation(model, capture.params, capture.timestamps)
+        if file_format == "glb":
+            from .gltf import write_glb
+
+            return write_glb(animation, out)
+        from .bvh import write_bvh
+
+        return write_bvh(animation, out)
+    from .tables import write_csv, write_npz
+
+    return write_npz(model, capture, out) if file_format == "npz" else write_csv(model, capture, out)
