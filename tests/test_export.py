@@ -217,3 +217,30 @@ def test_export_capture_and_cli(model, capture_folder, tmp_path):
     assert result.exit_code == 1 and "no such capture folder" in result.output
     result = runner.invoke(app, ["export", str(capture_folder), "--format", "fbx"])
     assert result.exit_code == 1 and "unknown export format 'fbx'" in result.output
+
+
+def test_overlay_videos(model, capture_folder, tmp_path):
+    import cv2
+
+    from holocap.export.overlay import OverlayTimings, write_overlay_videos
+
+    inputs = []
+    for name in ("front", "side"):
+        path = tmp_path / f"{name}.mp4"
+        writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), FPS, (160, 120))
+        for _ in range(FRAMES):
+            writer.write(np.full((120, 160, 3), 40, np.uint8))
+        writer.release()
+        inputs.append(path)
+    with pytest.raises(ExportError, match="no footage found for camera"):
+        write_overlay_videos(capture_folder, tmp_path / "none", model=model)
+    timings = OverlayTimings()
+    paths = write_overlay_videos(capture_folder, tmp_path / "overlay", model=model, inputs=inputs, timings=timings)
+    assert [p.name for p in paths] == ["front.mp4", "side.mp4"] and timings.frames == 2 * FRAMES
+    video = cv2.VideoCapture(str(paths[0]))
+    ok, image = video.read()
+    assert ok and image.shape == (120, 160, 3)
+    # The body stands in the middle of the front view: drawn there, background left alone.
+    changed = np.abs(image.astype(int) - 40).max(axis=2) > 15
+    assert changed[31:92, 58:107].mean() > 0.25  # the projected body's box (58..106, 31..92)
+    assert changed[100:, :20].mean() < 0.02
