@@ -244,3 +244,13 @@ def test_overlay_videos(model, capture_folder, tmp_path):
     changed = np.abs(image.astype(int) - 40).max(axis=2) > 15
     assert changed[31:92, 58:107].mean() > 0.25  # the projected body's box (58..106, 31..92)
     assert changed[100:, :20].mean() < 0.02
+
+
+def test_report(model, capture_folder, tmp_path):
+    from holocap.export import export_capture
+
+    path = export_capture(capture_folder, "report", tmp_path / "report.html", model=model)
+    text = path.read_text()
+    assert text.startswith("<!doctype html>") and "Reprojection error per view" in text
+    assert "<td>front</td>" in text and "unreliable frames (&lt; 0.5)" in text and "<td>1: 1</td>" in text
+    assert text.count("data:image/png;base64,") == 2 and "http" not in text  # self-contained

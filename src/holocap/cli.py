@@ -256,21 +256,25 @@ def capture(
 @app.command("export")
 def export_command(
     capture_folder: Path = typer.Argument(..., metavar="CAPTURE", help="A capture folder (holocap capture -o)."),
-    file_format: str = typer.Option("glb", "--format", "-f", help="glb, bvh, npz or csv."),
+    file_format: str = typer.Option("glb", "--format", "-f", help="glb, bvh, npz, csv, overlay or report."),
     out: Path = typer.Option(None, "-o", "--out", help="Output file (default: CAPTURE/export/<name>.<format>)."),
+    inputs: list[Path] = typer.Option(None, "--inputs", help="Footage per camera for overlay/report "
+                                                             "(default: the capture's own inputs)."),
 ) -> None:
-    """Export a capture: glTF 2.0 .glb (skinned mesh, expressions), BVH, npz or CSV (docs/EXPORT.md)."""
+    """Export a capture: glTF 2.0 .glb (skinned mesh, expressions), BVH, npz, CSV, overlay videos
+    or an HTML quality report (docs/EXPORT.md)."""
     import time
 
     from holocap.export import ExportError, export_capture
 
     start = time.perf_counter()
     try:
-        path = export_capture(capture_folder, file_format.lower(), out)
+        path = export_capture(capture_folder, file_format.lower(), out, inputs=inputs or None)
     except ExportError as error:
         typer.echo(f"error: {error}", err=True)
         raise typer.Exit(1)
-    typer.echo(f"wrote {path} ({path.stat().st_size / 1e6:.2f} MB) in {time.perf_counter() - start:.1f} s")
+    size = sum(p.stat().st_size for p in path.glob("*.mp4")) if path.is_dir() else path.stat().st_size
+    typer.echo(f"wrote {path} ({size / 1e6:.2f} MB) in {time.perf_counter() - start:.1f} s")
 
 
 if __name__ == "__main__":

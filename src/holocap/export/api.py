@@ -7,19 +7,25 @@ from pathlib import Path
 
 from .capture_files import ExportError, load_capture
 
-FORMATS = ("glb", "bvh", "npz", "csv")
+FORMATS = ("glb", "bvh", "npz", "csv", "overlay", "report")
 PROTECTED = ("capture.npz", "cameras.json", "summary.json", "observations.npz")
 
 
 def default_output(folder: Path, file_format: str) -> Path:
-    """``CAPTURE/export/<capture name>.<format>``: never one of the capture's own files."""
+    """``CAPTURE/export/<capture name>.<ext>`` (overlay: the folder ``CAPTURE/export/overlay``)."""
     folder = Path(folder)
-    return folder / "export" / f"{folder.resolve().name or 'capture'}.{file_format}"
+    if file_format == "overlay":
+        return folder / "export" / "overlay"
+    extension = "html" if file_format == "report" else file_format
+    return folder / "export" / f"{folder.resolve().name or 'capture'}.{extension}"
 
 
 def export_capture(folder: str | os.PathLike, file_format: str, out: str | os.PathLike | None = None,
-                   model=None) -> Path:
-    """Export the capture in ``folder`` as ``file_format`` (glb, bvh, npz, csv) to ``out``.
+                   model=None, inputs: list[Path] | None = None) -> Path:
+    """Export the capture in ``folder`` as ``file_format`` to ``out``; returns what was written.
+
+    Formats: glb, bvh, npz, csv (a file each); overlay (a folder of ``<camera>.mp4``); report
+    (an HTML file). inputs: the footage for overlay/report (default: summary.json's inputs).
 
     Raises ExportError for an unknown format, an unreadable capture folder (naming the file), or
     an output that would overwrite one of the capture's own files.
@@ -35,6 +41,15 @@ def export_capture(folder: str | os.PathLike, file_format: str, out: str | os.Pa
         from holocap.model import HumanModel
 
         model = HumanModel()
+    if file_format == "overlay":
+        from .overlay import write_overlay_videos
+
+        write_overlay_videos(folder, out, model=model, inputs=inputs)
+        return out
+    if file_format == "report":
+        from .report import write_report
+
+        return write_report(folder, out, model=model, inputs=inputs)
     if file_format in ("glb", "bvh"):
         from .animation import skinned_animation
 
