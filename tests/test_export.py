@@ -254,3 +254,20 @@ def test_report(model, capture_folder, tmp_path):
     assert text.startswith("<!doctype html>") and "Reprojection error per view" in text
     assert "<td>front</td>" in text and "unreliable frames (&lt; 0.5)" in text and "<td>1: 1</td>" in text
     assert text.count("data:image/png;base64,") == 2 and "http" not in text  # self-contained
+
+
+def test_glb_structure_and_four_influences(model, capture_folder, tmp_path):
+    import pygltflib
+
+    from holocap.export.gltf import write_glb
+
+    capture = load_capture(capture_folder)
+    animation = skinned_animation(model, capture.params, capture.timestamps)
+    document = pygltflib.GLTF2().load(str(write_glb(animation, tmp_path / "all.glb")))
+    attributes = document.meshes[0].primitives[0].attributes
+    assert getattr(attributes, "JOINTS_2", None) is not None and len(document.skins[0].joints) == len(model.bone_labels)
+    assert document.meshes[0].extras["targetNames"] == model.expression_labels
+    assert len(document.animations[0].channels) == 2 * len(model.bone_labels) + 1
+    document = pygltflib.GLTF2().load(str(write_glb(animation, tmp_path / "four.glb", max_influences=4)))
+    attributes = document.meshes[0].primitives[0].attributes
+    assert attributes.JOINTS_0 is not None and getattr(attributes, "JOINTS_1", None) is None

@@ -46,8 +46,21 @@ class _Buffer:
         return len(self.document.accessors) - 1
 
 
-def glb_document(animation: SkinnedAnimation, name: str = "holocap") -> tuple[gl.GLTF2, bytes]:
-    """The glTF document and its binary buffer."""
+def limit_influences(weights: np.ndarray, indices: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
+    """Keep each vertex's ``count`` largest skin weights, renormalised (for 4-influence players)."""
+    order = np.argsort(-weights, axis=1)[:, :count]
+    weights = np.take_along_axis(weights, order, axis=1)
+    return weights / weights.sum(axis=1, keepdims=True), np.take_along_axis(indices, order, axis=1)
+
+
+def glb_document(animation: SkinnedAnimation, name: str = "holocap",
+                 max_influences: int | None = None) -> tuple[gl.GLTF2, bytes]:
+    """The glTF document and its binary buffer.
+
+    max_influences: None keeps all 9 skin influences per vertex (3 JOINTS/WEIGHTS sets; exact
+    playback in Blender); 4 writes one set for players that read only JOINTS_0 (three.js), at up
+    to ~1 cm of error near the joints.
+    """
     document = gl.GLTF2(asset=gl.Asset(version="2.0", generator="holocap"), scene=0)
     buffer = _Buffer(document)
     f32, u16, u32 = gl.FLOAT, gl.UNSIGNED_SHORT, gl.UNSIGNED_INT
@@ -58,6 +71,8 @@ def glb_document(animation: SkinnedAnimation, name: str = "holocap") -> tuple[gl
     attributes.NORMAL = buffer.add(_vertex_normals(animation.bind_vertices, animation.faces), gl.VEC3, f32,
                                    vertex_target)
     weights, indices = animation.joint_weights, animation.joint_indices
+    if max_influences is not None and max_influences < weights.shape[1]:
+        weights, indices = limit_influences(weights, indices, max_influences)
     sets = -(-weights.shape[1] // INFLUENCES_PER_SET)
     padded = sets * INFLUENCES_PER_SET
     weights = np.pad(weights, ((0, 0), (0, padded - weights.shape[1]))).astype(np.float32)
@@ -111,10 +126,10 @@ def glb_document(animation: SkinnedAnimation, name: str = "holocap") -> tuple[gl
     return document, bytes(buffer.data)
 
 
-def write_glb(animation: SkinnedAnimation, path: str | os.PathLike) -> Path:
-    """Write ``path`` (.glb) atomically; returns the path."""
+def write_glb(animation: SkinnedAnimation, path: str | os.PathLike, max_influences: int | None = None) -> Path:
+    """Write ``path`` (.glb) atomically; returns the path. ``max_influences``: see ``glb_document``."""
     path = Path(path)
-    document, data = glb_document(animation, name=path.stem or "holocap")
+    document, data = glb_document(animation, name=path.stem or "holocap", max_influences=max_influences)
     document.set_binary_blob(data)
     return write_atomic(path, document.save_binary)
 
