@@ -82,8 +82,15 @@ BLENDER_SCRIPT = textwrap.dedent("""
 
     path, times = sys.argv[1], json.loads(sys.argv[2])
     bpy.ops.wm.read_factory_settings(use_empty=True)
-    bpy.ops.import_scene.gltf(filepath=path)
     scene = bpy.context.scene
+    if path.endswith(".fbx"):
+        bpy.ops.import_scene.fbx(filepath=path)
+        # The FBX importer starts the baked keys at the first action frame.
+        fps = scene.render.fps / scene.render.fps_base
+        start = min(action.frame_range[0] for action in bpy.data.actions)
+        times = [start / fps + time for time in times]
+    else:
+        bpy.ops.import_scene.gltf(filepath=path)
     fps = scene.render.fps / scene.render.fps_base
     meshes = [o for o in scene.objects if o.type == "MESH" and o.data.shape_keys is not None]
     mesh = meshes[0]
@@ -103,12 +110,14 @@ BLENDER_SCRIPT = textwrap.dedent("""
 """)
 
 
-def test_glb_blender_round_trip(model, capture_folder, posed_vertices, tmp_path):
+@pytest.mark.parametrize("file_format", ["glb", "fbx"])
+def test_blender_round_trip(model, capture_folder, posed_vertices, tmp_path, file_format):
+    from holocap.export.fbx import write_fbx
     from holocap.export.gltf import write_glb
 
     capture = load_capture(capture_folder)
     animation = skinned_animation(model, capture.params, capture.timestamps)
-    path = write_glb(animation, tmp_path / "capture.glb")
+    path = (write_glb if file_format == "glb" else write_fbx)(animation, tmp_path / f"capture.{file_format}")
     script = tmp_path / "import_glb.py"
     script.write_text(BLENDER_SCRIPT)
     run = subprocess.run([sys.executable, str(script), str(path), json.dumps(animation.times.tolist())],
@@ -118,7 +127,7 @@ def test_glb_blender_round_trip(model, capture_folder, posed_vertices, tmp_path)
     assert result["shape_keys"][1:] == model.expression_labels  # key 0 is Blender's Basis
     for frame, points in enumerate(result["frames"]):
         points = np.asarray(points)
-        # Blender's importer turns glTF's y up into z up: (x, y, z)_glTF → (x, -z, y)_Blender.
+        # Blender's importers turn y up into z up: (x, y, z)_glTF/FBX → (x, -z, y)_Blender.
         gltf = np.stack([points[:, 0], points[:, 2], -points[:, 1]], axis=1)
         assert gltf.shape == posed_vertices[frame].shape
         error = np.abs(gltf - posed_vertices[frame]).max()
@@ -215,8 +224,8 @@ def test_export_capture_and_cli(model, capture_folder, tmp_path):
     runner = CliRunner()
     result = runner.invoke(app, ["export", str(tmp_path / "missing"), "--format", "glb"])
     assert result.exit_code == 1 and "no such capture folder" in result.output
-    result = runner.invoke(app, ["export", str(capture_folder), "--format", "fbx"])
-    assert result.exit_code == 1 and "unknown export format 'fbx'" in result.output
+    result = runner.invoke(app, ["export", str(capture_folder), "--format", "obj"])
+    assert result.exit_code == 1 and "unknown export format 'obj'" in result.output
 
 
 def test_overlay_videos(model, capture_folder, tmp_path):

@@ -256,13 +256,13 @@ def capture(
 @app.command("export")
 def export_command(
     capture_folder: Path = typer.Argument(..., metavar="CAPTURE", help="A capture folder (holocap capture -o)."),
-    file_format: str = typer.Option("glb", "--format", "-f", help="glb, bvh, npz, csv, overlay or report."),
+    file_format: str = typer.Option("glb", "--format", "-f", help="glb, bvh, npz, csv, fbx, overlay or report."),
     out: Path = typer.Option(None, "-o", "--out", help="Output file (default: CAPTURE/export/<name>.<format>)."),
     inputs: list[Path] = typer.Option(None, "--inputs", help="Footage per camera for overlay/report "
                                                              "(default: the capture's own inputs)."),
 ) -> None:
-    """Export a capture: glTF 2.0 .glb (skinned mesh, expressions), BVH, npz, CSV, overlay videos
-    or an HTML quality report (docs/EXPORT.md)."""
+    """Export a capture: glTF 2.0 .glb (skinned mesh, expressions), BVH, npz, CSV, FBX, overlay
+    videos or an HTML quality report (docs/EXPORT.md)."""
     import time
 
     from holocap.export import ExportError, export_capture

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from .capture_files import ExportError, load_capture
 
-FORMATS = ("glb", "bvh", "npz", "csv", "overlay", "report")
+FORMATS = ("glb", "bvh", "npz", "csv", "fbx", "overlay", "report")
 PROTECTED = ("capture.npz", "cameras.json", "summary.json", "observations.npz")
 
 
@@ -24,7 +24,7 @@ def export_capture(folder: str | os.PathLike, file_format: str, out: str | os.Pa
                    model=None, inputs: list[Path] | None = None) -> Path:
     """Export the capture in ``folder`` as ``file_format`` to ``out``; returns what was written.
 
-    Formats: glb, bvh, npz, csv (a file each); overlay (a folder of ``<camera>.mp4``); report
+    Formats: glb, bvh, npz, csv, fbx (a file each; fbx through Blender); overlay (a folder of ``<camera>.mp4``); report
     (an HTML file). inputs: the footage for overlay/report (default: summary.json's inputs).
 
     Raises ExportError for an unknown format, an unreadable capture folder (naming the file), or
@@ -50,10 +50,14 @@ def export_capture(folder: str | os.PathLike, file_format: str, out: str | os.Pa
         from .report import write_report
 
         return write_report(folder, out, model=model, inputs=inputs)
-    if file_format in ("glb", "bvh"):
+    if file_format in ("glb", "bvh", "fbx"):
         from .animation import skinned_animation
 
         animation = skinned_animation(model, capture.params, capture.timestamps)
+        if file_format == "fbx":
+            from .fbx import write_fbx
+
+            return write_fbx(animation, out)
         if file_format == "glb":
             from .gltf import write_glb
 
