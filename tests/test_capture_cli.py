@@ -22,6 +22,7 @@ def test_capture_of_the_embedded_sample_writes_the_capture_folder(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert set(summary["timings_s"]) >= {"observe", "initialise", "placement", "body", "cameras", "world", "total"}
     assert (out / "observations.npz").exists() and (out / "cameras.json").exists()
+    assert (out / "export" / "capture.glb").stat().st_size > 1_000_000  # the animated, skinned mesh
 
 
 def test_capture_of_a_missing_file_says_which(tmp_path):

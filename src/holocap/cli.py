@@ -230,14 +230,18 @@ def capture(
     No calibration is needed: cameras come from the person. Detections are cached, so a re-run
     after an interruption resumes.
     """
+    from holocap.export import ExportError, export_capture
     from holocap.fit.capture import CaptureError, CaptureOptions, capture_inputs
     from holocap.io import InputError
-    from holocap.model import LandmarkSetError
+    from holocap.model import HumanModel, LandmarkSetError
 
     inputs = inputs or embedded_sample_videos()
     try:
-        result = capture_inputs(inputs, out, CaptureOptions(iterations=iterations, height=height), stop=stop)
-    except (InputError, CaptureError, LandmarkSetError) as error:
+        model = HumanModel()
+        result = capture_inputs(inputs, out, CaptureOptions(iterations=iterations, height=height), model=model,
+                                stop=stop)
+        animation = export_capture(out, "glb", model=model)  # what animators open first
+    except (InputError, CaptureError, LandmarkSetError, ExportError) as error:
         typer.echo(f"error: {error}", err=True)
         raise typer.Exit(1)
     except KeyboardInterrupt:
@@ -250,7 +254,7 @@ def capture(
         typer.echo(f"  {name}: median reprojection error {error:.1f} px" if error is not None else f"  {name}: unseen")
     for warning in summary["warnings"]:
         typer.echo(f"warning: {warning}", err=True)
-    typer.echo(f"wrote {out / 'capture.npz'}, {out / 'cameras.json'}, {out / 'summary.json'}")
+    typer.echo(f"wrote {out / 'capture.npz'}, {out / 'cameras.json'}, {out / 'summary.json'}, {animation}")
 
 
 @app.command("export")
