@@ -17,13 +17,19 @@ from holocap.synth import PART_LABELS, SceneConfig, SynthError, generate, mesh_r
 from holocap.synth import groundtruth as gt
 from holocap.synth.dataset import frame_done_path, scene_name
 from holocap.synth.scene import FULL_FRAME_DIAGONAL_MM
+from conftest import shared_path
 
 SEED = 11
 
 
+def cmu_motion_files() -> list[str]:
+    """The shared CMU motions (the test skips, saying so, where ../shared is absent)."""
+    return sorted(str(path) for path in shared_path("data", "cmu_bvh_samples").glob("*.bvh"))
+
+
 def tiny_config(**changes) -> SceneConfig:
     options = dict(num_views=2, num_frames=2, resolution=144, samples=8, aspect="portrait", denoise=False,
-                   max_occluders=0, distractor_probability=0.0, fill=(0.85, 0.92))
+                   max_occluders=0, distractor_probability=0.0, fill=(0.85, 0.92), motion_files=cmu_motion_files())
     options.update(changes)
     return SceneConfig(**options)
 
