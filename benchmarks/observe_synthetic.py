@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from holocap.camera import Cameras
-from holocap.observe import MediaPipeHolistic, SigmaModel, calibration_report, fit_sigma_model
+from holocap.observe import MediaPipeHolistic, calibration_report, fit_sigma_model
 from holocap.observe.detector import FrameDetection
 from holocap.observe.embedding import embed_landmarks, triangulate_robust
 from holocap.observe.mediapipe_holistic import swap_sides

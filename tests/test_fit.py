@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import roma
 import torch
 
 from holocap.camera import Cameras, default_intrinsics

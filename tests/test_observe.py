@@ -12,7 +12,7 @@ import pytest
 from typer.testing import CliRunner
 
 from holocap.io import InputError
-from holocap.observe import (FrameDetection, LandmarkDetector, Observations, SigmaModel, Tracker,
+from holocap.observe import (LandmarkDetector, Observations, SigmaModel, Tracker,
                              calibration_report, fit_sigma_model, observe)
 
 

@@ -84,7 +84,7 @@ def test_embedding_finds_known_mesh_points_through_noisy_multiview_detections(bo
 def test_embed_detector_runs_the_whole_chain_with_a_detector_that_sees_the_truth(bodies):
     """A stand-in detector 'sees' known mesh points (projected, with noise): embed_detector must
     triangulate them over views and frames and find the points on the mesh again."""
-    from holocap.observe import FrameDetection, LandmarkDetector, SigmaModel, Tracker
+    from holocap.observe import LandmarkDetector, SigmaModel, Tracker
     from holocap.observe.embedding import embed_detector
 
     rng = np.random.default_rng(2)

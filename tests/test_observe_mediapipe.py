@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 import torch
 
 from conftest import shared_path
@@ -64,7 +63,7 @@ def test_demo_frames_are_detected_and_consistent_across_views(tmp_path):
 
 
 def test_a_left_right_flip_between_frames_is_detected_and_undone():
-    from holocap.observe.mediapipe_holistic import BODY_MIRROR, is_side_flip, swap_sides
+    from holocap.observe.mediapipe_holistic import is_side_flip, swap_sides
 
     rng = np.random.default_rng(0)
     detector = MediaPipeHolistic()
