@@ -68,6 +68,7 @@ def test_capture_recovers_cameras_and_body_up_to_similarity(model, generator, tm
         vertices = model(capture.params).vertices
     assert abs(float(vertices[..., 1].min())) < 0.05
     assert np.nanmedian(capture.reprojection_error_px) < 3.0
+    assert (capture.frame_confidence > 0.8).all() and capture.summary["unreliable_frames"] == []
     capture.save(tmp_path / "out")
     loaded = Capture.load(tmp_path / "out")
     torch.testing.assert_close(loaded.params.body_pose, capture.params.body_pose)
@@ -76,9 +77,10 @@ def test_capture_recovers_cameras_and_body_up_to_similarity(model, generator, tm
 
 
 def test_a_camera_that_never_sees_the_person_is_dropped_and_no_person_is_an_error(model, generator):
-    observations, cameras, _, sets = synthetic_capture_problem(model, generator, frames=2)
+    observations, cameras, _, sets = synthetic_capture_problem(model, generator, frames=3)
     visible = observations.visible.copy()
     visible[:, 2] = False
+    visible[1] = False  # nobody seen in frame 1: filled from its neighbours, and flagged
     blind = Observations(observations.camera_names, observations.landmark_sets, observations.mean,
                          observations.sigma, visible, observations.timestamps, world_pose=observations.world_pose,
                          world_pose_labels=observations.world_pose_labels)
@@ -86,6 +88,8 @@ def test_a_camera_that_never_sees_the_person_is_dropped_and_no_person_is_an_erro
         capture = fit_observations(model, blind, cameras.image_size.numpy(), landmark_sets=sets,
                                    options=CaptureOptions(iterations=5, estimate_time_offsets=False))
     assert capture.cameras.names == ["cam0", "cam1"]
+    assert capture.frame_confidence[1] == 0.0 and 1 in capture.summary["unreliable_frames"]
+    assert capture.frame_confidence[0] > 0.5 and np.isnan(capture.reprojection_error_px[1]).all()
     nobody = Observations(observations.camera_names, observations.landmark_sets, observations.mean,
                           observations.sigma, np.zeros_like(visible), observations.timestamps)
     with pytest.raises(CaptureError, match="no person"):

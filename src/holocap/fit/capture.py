@@ -332,8 +332,10 @@ def _select_cameras(observations: Observations, cameras: np.ndarray) -> Observat
 def _quality(fit: SequenceFit, observations: Observations, robust_scale: float | None) -> tuple[np.ndarray, np.ndarray]:
     """Per frame and view mean pixel error (F, C), and per-frame confidence (F,) in [0, 1].
 
-    Confidence = (fraction of landmarks seen in the best view) × (share of seen landmarks
-    fitted within 3 σ): low where the person is hidden or the fit disagrees with the detections.
+    Confidence = (how much of the person is seen) × (share of seen landmarks fitted within 3 σ):
+    low where the person is hidden or the fit disagrees with the detections. "How much is seen"
+    averages, over the landmark sets (body, face, each hand), the visible fraction of each set in
+    the view that sees most of it, so 478 face points do not outweigh the 33 of the body.
     """
     from holocap.camera.projection import project_points
 
@@ -346,7 +348,8 @@ def _quality(fit: SequenceFit, observations: Observations, robust_scale: float |
     with np.errstate(invalid="ignore"):
         errors = np.where(visible, distance, 0.0).sum(-1) / visible.sum(-1)
         within = np.where(visible, distance <= 3.0 * observations.sigma, False).sum(axis=(1, 2)) / visible.sum(axis=(1, 2))
-    seen_fraction = visible.mean(axis=2).max(axis=1)
+    seen_fraction = np.mean([visible[:, :, observations.set_slice(name)].mean(axis=2).max(axis=1)
+                             for name, _ in observations.landmark_sets], axis=0)
     confidence = np.nan_to_num(within) * seen_fraction
     return np.where(visible.any(-1), errors, np.nan), confidence
 
