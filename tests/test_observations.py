@@ -16,7 +16,7 @@ def make_observations(frames=3, cameras=2, rng=None) -> Observations:
         camera_names=[f"cam{c}" for c in range(cameras)], landmark_sets=[("body", 5), ("face", 7)],
         mean=rng.uniform(0, 1000, (frames, cameras, landmarks, 2)),
         sigma=np.where(visible, rng.uniform(1, 5, (frames, cameras, landmarks)), np.nan), visible=visible,
-        timestamps=np.arange(frames)[:, None] / 60.0 + np.array([0.0, 0.013]), detector="test/1")
+        timestamps=np.arange(frames)[:, None] / 60.0 + 0.013 * np.arange(cameras), detector="test/1")
 
 
 def test_round_trip_keeps_every_field(tmp_path):
@@ -59,3 +59,11 @@ def test_malformed_fields_are_named(tmp_path):
         Observations.load(tmp_path / "future.npz")
     with pytest.raises(ObservationsError, match="does not exist"):
         Observations.load(tmp_path / "absent.npz")
+
+
+def test_selecting_cameras_keeps_their_data_in_order():
+    observations = make_observations(cameras=3)
+    chosen = observations.select_cameras([2, 0])
+    assert chosen.camera_names == ["cam2", "cam0"]
+    np.testing.assert_array_equal(chosen.mean[:, 0], observations.mean[:, 2])
+    np.testing.assert_array_equal(chosen.timestamps[:, 1], observations.timestamps[:, 0])

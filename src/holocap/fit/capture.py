@@ -217,7 +217,8 @@ def fit_observations(model: HumanModel, observations: Observations, image_sizes:
         message = f"camera '{observations.camera_names[camera]}' never sees the person: dropped"
         warnings.warn(message)
         warnings_list.append(message)
-    observations = _select_cameras(observations, kept)
+    if len(kept) < len(observations.camera_names):
+        observations = observations.select_cameras(kept)
     image_sizes = np.asarray(image_sizes)[kept]
     frames, count, _ = observations.shape
     names = observations.camera_names
@@ -315,18 +316,6 @@ def _fps(observations: Observations) -> float:
     steps = np.diff(observations.timestamps[:, 0])
     steps = steps[steps > 0]
     return float(1.0 / np.median(steps)) if len(steps) else 30.0
-
-
-def _select_cameras(observations: Observations, cameras: np.ndarray) -> Observations:
-    if len(cameras) == len(observations.camera_names):
-        return observations
-    return Observations(
-        camera_names=[observations.camera_names[c] for c in cameras], landmark_sets=observations.landmark_sets,
-        mean=observations.mean[:, cameras], sigma=observations.sigma[:, cameras],
-        visible=observations.visible[:, cameras], timestamps=observations.timestamps[:, cameras],
-        detector=observations.detector,
-        world_pose=None if observations.world_pose is None else observations.world_pose[:, cameras],
-        world_pose_labels=observations.world_pose_labels)
 
 
 def _quality(fit: SequenceFit, observations: Observations, robust_scale: float | None) -> tuple[np.ndarray, np.ndarray]:

@@ -106,6 +106,16 @@ class Observations:
             start += count
         raise KeyError(f"no landmark set '{name}' in these observations: {[n for n, _ in self.landmark_sets]}")
 
+    def select_cameras(self, cameras) -> "Observations":
+        """The observations of the cameras at the given indices, in that order."""
+        cameras = np.asarray(cameras, dtype=np.int64)
+        return Observations(
+            camera_names=[self.camera_names[c] for c in cameras], landmark_sets=self.landmark_sets,
+            mean=self.mean[:, cameras], sigma=self.sigma[:, cameras], visible=self.visible[:, cameras],
+            timestamps=self.timestamps[:, cameras], detector=self.detector,
+            world_pose=None if self.world_pose is None else self.world_pose[:, cameras],
+            world_pose_labels=self.world_pose_labels)
+
     def save(self, path: str | os.PathLike) -> None:
         """Write the versioned ``.npz`` file (docs/FORMAT.md), atomically."""
         write_npz_atomic(Path(path), {
