@@ -3,23 +3,20 @@
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from holocap.atomic import write_atomic
 
-def write_npz_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
+
+def write_npz_atomic(path: str | os.PathLike, arrays: dict[str, np.ndarray]) -> Path:
     """Write ``arrays`` to ``path`` so that a reader never sees a half-written file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(handle, "wb") as stream:
+    def write(temporary: str) -> None:
+        with open(temporary, "wb") as stream:
             np.savez(stream, **arrays)
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
+
+    return write_atomic(path, write)
 
 
 def read_npz(path: Path, file_format: str, version: int, error: type[ValueError]) -> dict[str, np.ndarray]:

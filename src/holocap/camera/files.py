@@ -9,11 +9,12 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 import xml.etree.ElementTree as ElementTree
 from pathlib import Path
 
 import torch
+
+from holocap.atomic import write_text_atomic
 
 from .cameras import Y_UP_FROM_Z_UP, Cameras
 
@@ -58,17 +59,7 @@ def save_cameras_json(cameras: Cameras, path: str | os.PathLike) -> None:
             for index, name in enumerate(cameras.names)
         ],
     }
-    descriptor, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(descriptor, "w", encoding="utf-8") as stream:
-            json.dump(document, stream, indent=2)
-            stream.write("\n")
-            stream.flush()
-            os.fsync(stream.fileno())
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
+    write_text_atomic(path, json.dumps(document, indent=2) + "\n")
 
 
 def _is_number(value) -> bool:

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ._files import write_text_atomic
+from holocap.atomic import write_text_atomic
 from .animation import SkinnedAnimation
 
 EULER_ORDER = "ZXY"  # upper case: intrinsic, R = Rz · Rx · Ry, as BVH composes its channels

@@ -15,7 +15,7 @@ import tempfile
 from fractions import Fraction
 from pathlib import Path
 
-from ._files import write_atomic
+from holocap.atomic import write_atomic
 from .animation import SkinnedAnimation
 from .capture_files import ExportError
 

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pygltflib as gl
 
-from ._files import write_atomic
+from holocap.atomic import write_atomic
 from .animation import SkinnedAnimation
 
 INFLUENCES_PER_SET = 4

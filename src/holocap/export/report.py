@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._files import write_text_atomic
+from holocap.atomic import write_text_atomic
 from .capture_files import load_capture
 
 UNRELIABLE = 0.5

@@ -19,7 +19,8 @@ import torch
 from holocap.model import HumanModel
 from holocap.model.body_joints import body_joint_set
 
-from ._files import write_npz_file, write_text_atomic
+from holocap.atomic import write_text_atomic
+from holocap.npzfile import write_npz_atomic
 from .animation import frame_times
 
 EXPORT_FORMAT = "holocap.export"
@@ -59,7 +60,7 @@ def export_arrays(model: HumanModel, capture, vertices: bool = True) -> dict[str
 
 
 def write_npz(model: HumanModel, capture, path: str | os.PathLike, vertices: bool = True) -> Path:
-    return write_npz_file(path, export_arrays(model, capture, vertices))
+    return write_npz_atomic(path, export_arrays(model, capture, vertices))
 
 
 def csv_text(model: HumanModel, capture) -> str:

@@ -25,6 +25,7 @@ from holocap.fit.sync import estimate_time_offsets
 from holocap.fit.world import apply_alignment, floor_alignment
 from holocap.model import HumanModel, HumanParams, LandmarkSet, packaged_landmark_set
 from holocap.model.body_joints import body_joint_set
+from holocap.atomic import write_text_atomic
 from holocap.npzfile import read_npz, write_npz_atomic
 from holocap.observe import Observations
 
@@ -97,9 +98,7 @@ class Capture:
             arrays[f"labels/{name}"] = np.array(names)
         write_npz_atomic(folder / "capture.npz", arrays)
         save_cameras_json(self.cameras, folder / "cameras.json")
-        temporary = folder / ".summary.json.tmp"
-        temporary.write_text(json.dumps(self.summary, indent=2, default=float))
-        os.replace(temporary, folder / "summary.json")
+        write_text_atomic(folder / "summary.json", json.dumps(self.summary, indent=2, default=float))
 
     @classmethod
     def load(cls, folder: str | os.PathLike) -> "Capture":

@@ -14,14 +14,13 @@ plus the joint-limit energy (weight ``limit_weight``) of the body joints the flo
 
 from __future__ import annotations
 
-import os
-import tempfile
 import warnings
 from pathlib import Path
 
 import roma
 import torch
 
+from holocap.atomic import write_atomic
 from holocap.prior.flow import FlowDensity
 from holocap.prior.limits import JointLimits
 from holocap.prior.representation import MIRROR_ROTVEC, body_features, hand_features
@@ -153,16 +152,7 @@ class PosePrior(torch.nn.Module):
 
 
 def _save_atomic(state: dict, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    os.close(handle)
-    try:
-        torch.save(state, temporary)
-        os.chmod(temporary, 0o644)
-        os.replace(temporary, path)
-    finally:
-        if os.path.exists(temporary):
-            os.unlink(temporary)
+    write_atomic(path, lambda temporary: torch.save(state, temporary))
 
 
 def _load_checked(path: Path, file_format: str) -> dict:

@@ -6,8 +6,6 @@ Layout and file formats: docs/FORMAT.md (``holocap.synth_dataset`` and friends) 
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,6 +15,7 @@ import cv2
 import numpy as np
 import torch
 
+from holocap.atomic import write_atomic, write_text_atomic
 from holocap.synth import groundtruth
 from holocap.synth.regions import PART_LABELS, REGION_LABELS, MeshRegions, mesh_regions
 from holocap.synth.scene import SceneConfig, SceneSpec, SynthError, appearance_arrays, sample_scene
@@ -39,34 +38,22 @@ def camera_names(num_views: int) -> list[str]:
     return [f"cam{c}" for c in range(num_views)]
 
 
-def _write_atomic(path: Path, write: Callable[[str], None], suffix: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix)
-    os.close(handle)
-    try:
-        write(temporary)
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
-
-
 def write_json(path: Path, data: dict) -> None:
-    _write_atomic(path, lambda tmp: Path(tmp).write_text(json.dumps(data, indent=1)), ".json")
+    write_text_atomic(path, json.dumps(data, indent=1))
 
 
 def write_npz_compressed(path: Path, arrays: dict[str, np.ndarray]) -> None:
     def write(tmp):
         with open(tmp, "wb") as stream:
             np.savez_compressed(stream, **arrays)
-    _write_atomic(path, write, ".npz")
+    write_atomic(path, write, ".npz")
 
 
 def write_png(path: Path, rgb: np.ndarray) -> None:
     def write(tmp):
         if not cv2.imwrite(tmp, np.ascontiguousarray(rgb[..., ::-1]), [cv2.IMWRITE_PNG_COMPRESSION, 3]):
             raise OSError(f"could not write {path}")
-    _write_atomic(path, write, ".png")
+    write_atomic(path, write, ".png")
 
 
 def frame_done_path(scene_dir: Path, frame: int) -> Path:
