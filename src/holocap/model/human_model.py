@@ -571,8 +571,9 @@ class HumanModel(torch.nn.Module):
         rest axes, so the chain reduces to G_c = G_p D_c and w_c = w_p + G_p (h_c - h_p), the
         root staying at the origin; the rest orientations cancel out of the skinning. This is
         what ``anny.utils.kinematics.forward_kinematic`` computes on 4x4 matrices (checked in
-        tests/test_model.py); written on 3x3 rotations and batched matmuls it is 2-3x faster
-        on the CPU, which matters because fitting runs it thousands of times.
+        tests/test_model.py); written on 3x3 rotations and batched matmuls it is 1.6x faster
+        for 16 frames and 2.4x for 100 on the CPU (benchmarks/kinematics_speed.py), which
+        matters because fitting runs it thousands of times.
         """
         local, order, inverse, _ = self.kinematic_chain_indices
         rotations, heads = rotations[:, order], heads[:, order]
