@@ -236,3 +236,33 @@ def test_matches_raw_anny_forward(model, generator):
     vertices = reference["vertices"] @ to_model.T
     torch.testing.assert_close(ours.vertices.double()[:, away_from_eyes], vertices[:, away_from_eyes],
                                atol=2e-5, rtol=0)
+
+
+def test_the_symmetry_edits_answer_real_asymmetries_of_annys_targets(model):
+    """What MODEL.md says of Anny's data: its ARKit targets are symmetric only to ~2 mm, and the
+    excluded sideways shifts of midline parts are asymmetric by a large share of their size."""
+    from holocap.model.human_model import EXCLUDED_LOCAL_CHANGES, _mirror_label
+
+    anny = model.anny
+    flip = torch.tensor([-1.0, 1.0, 1.0], dtype=anny.blendshapes.dtype)
+    mirror = model.vertex_mirror_index
+    labels = anny.blendshape_labels
+
+    def mirror_residual(row: int, partner_row: int) -> tuple[float, float]:
+        image = anny.blendshapes[row][mirror] * flip
+        return float((image - anny.blendshapes[partner_row]).norm(dim=-1).max()), \
+            float(anny.blendshapes[row].norm(dim=-1).max())
+
+    actions = [label.split(":")[1] for label in labels if label.startswith("facial_action:")]
+    rows = {label.split(":")[1]: i for i, label in enumerate(labels) if label.startswith("facial_action:")}
+    worst = max(mirror_residual(rows[a], rows[_mirror_label(a)])[0] for a in actions)
+    assert 1e-3 < worst < 3e-3  # metres
+    local = [i for i, label in enumerate(labels) if label.startswith("local_change:")]
+    names = anny.local_change_labels
+    shares = []
+    for index, name in enumerate(names):
+        if EXCLUDED_LOCAL_CHANGES.match(name):
+            # A sideways shift mirrors onto its own opposite (the negative target).
+            residual, size = mirror_residual(local[2 * index], local[2 * index + 1])
+            shares.append(residual / size)
+    assert len(shares) == 7 and max(shares) > 0.3
