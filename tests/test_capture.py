@@ -56,7 +56,7 @@ def test_capture_recovers_cameras_and_body_up_to_similarity(model, generator, tm
     scale, rotation, translation = umeyama(estimate.reshape(-1, 3).double(), expected.reshape(-1, 3).double())
     aligned = scale * estimate.reshape(-1, 3).double() @ rotation.T + translation
     mpjpe = (aligned - expected.reshape(-1, 3)).norm(dim=-1).mean()
-    assert mpjpe < 0.03, mpjpe
+    assert mpjpe < 0.01, mpjpe  # measured 3 mm: exact detections, 0.5 px noise
     # Camera orientations relative to the reference agree with the truth.
     reference = cameras.names.index(capture.summary["reference_camera"])
     found = capture.cameras.R.double() @ capture.cameras.R[reference].double().T
