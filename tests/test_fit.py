@@ -87,6 +87,15 @@ def test_landmark_energy_is_zero_at_the_truth_and_ignores_invisible(model, gener
     hidden[:, 1] = False
     assert landmark_energy(points, K, R, t, dist, shifted, sigma, hidden) == pytest.approx(full.item() / 2, rel=1e-3)
     assert temporal_energy(points[:1]) == 0 and temporal_energy(points) > 0
+    # Unseen landmarks may hold NaN (as Observations allow): energy and gradients stay finite.
+    blurred = shifted.clone()
+    blurred[~hidden] = float("nan")
+    sigma_nan = sigma.clone()
+    sigma_nan[~hidden] = float("nan")
+    moving = points.detach().clone().requires_grad_(True)
+    energy = landmark_energy(moving, K, R, t, dist, blurred, sigma_nan, hidden)
+    energy.backward()
+    assert torch.isfinite(energy) and torch.isfinite(moving.grad).all() and moving.grad.abs().sum() > 0
 
 
 def test_multiview_fit_recovers_pose_and_shape(model, generator):

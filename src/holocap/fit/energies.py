@@ -34,6 +34,9 @@ def landmark_energy(points: torch.Tensor, K: torch.Tensor, R: torch.Tensor, t: t
     """
     projection = project_points(points[:, None], K, R, t, dist)  # (F, C, L, 2)
     seen = visible & (projection.depth > MIN_DEPTH_M)
+    # Unseen landmarks may hold NaN (Observations allow it): replace them before any arithmetic,
+    # since torch.where passes NaN gradients from the branch it does not select.
+    mean = torch.where(seen[..., None], mean, projection.pixels.detach())
     safe_sigma = torch.where(seen, sigma, torch.ones_like(sigma))
     squared = ((projection.pixels - mean) ** 2).sum(-1) / safe_sigma ** 2
     squared = torch.where(seen, squared, torch.zeros_like(squared))

@@ -177,10 +177,9 @@ class SequenceFit(ParamsOptimizer):
         if list(cameras.names) != list(observations.camera_names):
             raise ValueError(f"cameras {cameras.names} do not match the observations' {observations.camera_names}")
         dtype = model.dtype
-        # Unseen landmarks may hold NaN; zero them so no NaN reaches a gradient through torch.where.
+        self.mean = torch.as_tensor(observations.mean, dtype=dtype)
+        self.sigma = torch.as_tensor(observations.sigma, dtype=dtype)
         self.visible = torch.as_tensor(observations.visible)
-        self.mean = torch.nan_to_num(torch.as_tensor(observations.mean, dtype=dtype)) * self.visible[..., None]
-        self.sigma = torch.where(self.visible, torch.as_tensor(observations.sigma, dtype=dtype), torch.ones(()))
         self.reference_camera = reference_camera
         self.base_cameras = cameras.to(dtype=dtype)
         self.initial_centers = self.base_cameras.centers.detach().clone()
