@@ -260,13 +260,14 @@ def capture(
 @app.command("export")
 def export_command(
     capture_folder: Path = typer.Argument(..., metavar="CAPTURE", help="A capture folder (holocap capture -o)."),
-    file_format: str = typer.Option("glb", "--format", "-f", help="glb, bvh, npz, csv, fbx, overlay or report."),
+    file_format: str = typer.Option("glb", "--format", "-f",
+                                    help="glb, bvh, npz, csv, fbx, overlay, report or viewer."),
     out: Path = typer.Option(None, "-o", "--out", help="Output file (default: CAPTURE/export/<name>.<format>)."),
-    inputs: list[Path] = typer.Option(None, "--inputs", help="Footage per camera for overlay/report "
+    inputs: list[Path] = typer.Option(None, "--inputs", help="Footage per camera for overlay/report/viewer "
                                                              "(default: the capture's own inputs)."),
 ) -> None:
     """Export a capture: glTF 2.0 .glb (skinned mesh, expressions), BVH, npz, CSV, FBX, overlay
-    videos or an HTML quality report (docs/EXPORT.md)."""
+    videos, an HTML quality report or the browser viewer's folder (docs/EXPORT.md)."""
     import time
 
     from holocap.export import ExportError, export_capture
@@ -277,8 +278,47 @@ def export_command(
     except ExportError as error:
         typer.echo(f"error: {error}", err=True)
         raise typer.Exit(1)
-    size = sum(p.stat().st_size for p in path.glob("*.mp4")) if path.is_dir() else path.stat().st_size
+    size = sum(p.stat().st_size for p in path.rglob("*") if p.is_file()) if path.is_dir() else path.stat().st_size
     typer.echo(f"wrote {path} ({size / 1e6:.2f} MB) in {time.perf_counter() - start:.1f} s")
+
+
+@app.command()
+def view(
+    capture_folder: Path = typer.Argument(..., metavar="CAPTURE", help="A capture folder (holocap capture -o)."),
+    port: int = typer.Option(8765, "--port", min=0, max=65535, help="Port on 127.0.0.1 (0: any free port)."),
+    rebuild: bool = typer.Option(False, "--rebuild", help="Rebuild the viewer folder even if it is current."),
+    open_browser: bool = typer.Option(False, "--open", help="Also open the page in the default browser."),
+) -> None:
+    """Play a capture in the browser: builds CAPTURE/export/viewer/ if missing or stale (three.js from
+    `npm ci`), then serves it on 127.0.0.1 until Ctrl-C (docs/EXPORT.md, "Viewer")."""
+    from holocap.export import ExportError
+    from holocap.export.web_viewer import prepare_viewer, serve_viewer
+
+    try:
+        out, built = prepare_viewer(capture_folder, rebuild=rebuild,
+                                    progress=lambda: typer.echo("building the viewer (mesh, animation, videos)..."))
+    except ExportError as error:
+        typer.echo(f"error: {error}", err=True)
+        raise typer.Exit(1)
+    try:
+        server = serve_viewer(out, port)
+    except OSError as error:
+        typer.echo(f"error: cannot listen on 127.0.0.1:{port}: {error.strerror or error} (choose another --port, "
+                   "or 0 for any free one)", err=True)
+        raise typer.Exit(1)
+    url = f"http://127.0.0.1:{server.server_address[1]}/"
+    typer.echo(f"{'built' if built else 'serving the current'} {out}")
+    typer.echo(f"viewer at {url} (Ctrl-C to stop)")
+    if open_browser:
+        import webbrowser
+
+        webbrowser.open(url)
+    try:
+        server.serve_forever()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.server_close()
 
 
 if __name__ == "__main__":

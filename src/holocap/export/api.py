@@ -7,15 +7,16 @@ from pathlib import Path
 
 from .capture_files import ExportError, load_capture
 
-FORMATS = ("glb", "bvh", "npz", "csv", "fbx", "overlay", "report")
+FORMATS = ("glb", "bvh", "npz", "csv", "fbx", "overlay", "report", "viewer")
 PROTECTED = ("capture.npz", "cameras.json", "summary.json", "observations.npz")
 
 
 def default_output(folder: Path, file_format: str) -> Path:
-    """``CAPTURE/export/<capture name>.<ext>`` (overlay: the folder ``CAPTURE/export/overlay``)."""
+    """``CAPTURE/export/<capture name>.<ext>`` (overlay, viewer: the folders ``CAPTURE/export/overlay``,
+    ``CAPTURE/export/viewer``)."""
     folder = Path(folder)
-    if file_format == "overlay":
-        return folder / "export" / "overlay"
+    if file_format in ("overlay", "viewer"):
+        return folder / "export" / file_format
     extension = "html" if file_format == "report" else file_format
     return folder / "export" / f"{folder.resolve().name or 'capture'}.{extension}"
 
@@ -25,7 +26,8 @@ def export_capture(folder: str | os.PathLike, file_format: str, out: str | os.Pa
     """Export the capture in ``folder`` as ``file_format`` to ``out``; returns what was written.
 
     Formats: glb, bvh, npz, csv, fbx (a file each; fbx through Blender); overlay (a folder of ``<camera>.mp4``); report
-    (an HTML file). inputs: the footage for overlay/report (default: summary.json's inputs).
+    (an HTML file); viewer (a folder the browser viewer plays, needs three.js from ``npm ci``). inputs: the footage
+    for overlay/report/viewer (default: summary.json's inputs).
 
     Raises ExportError for an unknown format, an unreadable capture folder (naming the file), or
     an output that would overwrite one of the capture's own files.
@@ -36,6 +38,10 @@ def export_capture(folder: str | os.PathLike, file_format: str, out: str | os.Pa
     out = Path(out) if out is not None else default_output(folder, file_format)
     if out.resolve().parent == folder.resolve() and out.name in PROTECTED:
         raise ExportError(f"{out}: is one of the capture's own files; choose another output with -o")
+    if file_format == "viewer":
+        from .web_viewer import write_viewer
+
+        return write_viewer(folder, out, model=model, inputs=inputs)
     capture = load_capture(folder)
     if model is None:
         from holocap.model import HumanModel
