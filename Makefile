@@ -4,6 +4,8 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
+# The browser viewer's three.js (and playwright-core for its test), from package-lock.json.
+NODE_STAMP := node_modules/.installed-stamp
 # Anny builds its model cache on first use (about a minute); keep it inside the checkout
 # unless the caller points elsewhere.
 export HOLOCAP_CACHE_DIR ?= $(CURDIR)/.cache
@@ -16,11 +18,16 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[test]'
 	touch $(STAMP)
 
-demo: $(STAMP)
+$(NODE_STAMP): package.json package-lock.json
+	@command -v npm >/dev/null || { echo "npm (Node.js >= 20) is needed for the browser viewer's three.js; install Node.js"; exit 1; }
+	npm ci --no-audit --no-fund --loglevel=error
+	touch $(NODE_STAMP)
+
+demo: $(STAMP) $(NODE_STAMP)
 	$(BIN)/holocap capture --out out/demo
 
-test: $(STAMP)
+test: $(STAMP) $(NODE_STAMP)
 	$(BIN)/python -m pytest -q
 
 clean:
-	rm -rf $(VENV) .cache out
+	rm -rf $(VENV) .cache out node_modules

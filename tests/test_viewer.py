@@ -4,6 +4,7 @@ headless Chromium (tests/browser/viewer_check.mjs, driven by playwright-core).""
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -17,13 +18,13 @@ import torch
 
 from holocap.cli import embedded_sample_videos
 from holocap.export import ExportError, export_capture, load_capture, skinned_animation
-from holocap.export.web_viewer import prepare_viewer, serve_viewer, viewer_is_current
+from holocap.export.web_viewer import find_node_modules, prepare_viewer, serve_viewer, viewer_is_current
 from holocap.fit.capture import Capture
 from test_export import FPS, FRAMES, tiny_cameras, tiny_params
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 CHROMIUM = Path("/usr/bin/chromium")
-NODE_MODULES = REPO_ROOT / "node_modules"
+NODE_MODULES = Path(os.environ.get("HOLOCAP_NODE_MODULES") or REPO_ROOT / "node_modules")
 SIDE_OFFSET = 0.1  # s: the side camera's clock is 0.1 s behind the capture's
 START = 0.5  # s: the capture's first timestamp (inside the 1.65 s sample videos)
 
@@ -45,11 +46,23 @@ def viewer_capture(tmp_path_factory, model):
     return folder
 
 
+def three_missing() -> str | None:
+    try:
+        find_node_modules()
+    except ExportError as error:
+        return str(error)
+    return None
+
+
+needs_three = pytest.mark.skipif(three_missing() is not None, reason=f"three.js not installed: {three_missing()}")
+
+
 @pytest.fixture(scope="module")
 def viewer_folder(viewer_capture, model, tmp_path_factory):
     return export_capture(viewer_capture, "viewer", tmp_path_factory.mktemp("viewer") / "viewer", model=model)
 
 
+@needs_three
 def test_viewer_export_files(viewer_capture, viewer_folder, model, tmp_path):
     import pygltflib
 
@@ -116,6 +129,7 @@ def served(viewer_folder):
     server.server_close()
 
 
+@needs_three
 def test_server_local_with_ranges(served, viewer_folder):
     assert served.startswith("http://127.0.0.1:")
     with urllib.request.urlopen(served) as response:
@@ -127,6 +141,7 @@ def test_server_local_with_ranges(served, viewer_folder):
         assert response.read() == (viewer_folder / "videos/side.mp4").read_bytes()[100:200]
 
 
+@needs_three
 def test_view_command(viewer_capture, model):
     prepare_viewer(viewer_capture, model=model)  # current: `holocap view` serves it without a rebuild
     process = subprocess.Popen([sys.executable, "-m", "holocap.cli", "view", str(viewer_capture), "--port", "0"],
@@ -149,8 +164,10 @@ def test_view_command(viewer_capture, model):
 def browser_missing() -> str | None:
     if not CHROMIUM.is_file():
         return f"{CHROMIUM} not installed (apt-get install chromium)"
+    if three_missing() is not None:
+        return f"three.js not installed: {three_missing()}"
     if not (NODE_MODULES / "playwright-core" / "package.json").is_file():
-        return "node_modules/playwright-core missing (run `npm ci`)"
+        return f"{NODE_MODULES / 'playwright-core'} missing (run `npm ci`)"
     if shutil.which("node") is None:
         return "node not installed"
     return None
