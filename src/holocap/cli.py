@@ -290,7 +290,7 @@ def view(
     open_browser: bool = typer.Option(False, "--open", help="Also open the page in the default browser."),
 ) -> None:
     """Play a capture in the browser: builds CAPTURE/export/viewer/ if missing or stale (three.js from
-    `npm ci`), then serves it on 127.0.0.1 until Ctrl-C (docs/EXPORT.md, "Viewer")."""
+    `npm ci`), then serves it on 127.0.0.1 until Ctrl-C (docs/EXPORT.md, "Browser viewer")."""
     from holocap.export import ExportError
     from holocap.export.web_viewer import prepare_viewer, serve_viewer
 

@@ -1,6 +1,6 @@
 """The browser viewer of a capture: a self-contained folder three.js plays, and a local server.
 
-``write_viewer(CAPTURE, OUT)`` writes (docs/EXPORT.md, "Viewer"):
+``write_viewer(CAPTURE, OUT)`` writes (docs/EXPORT.md, "Browser viewer"):
 
 - ``index.html``, ``viewer.js``, ``viewer.css``: the page (package data in ``holocap/export/viewer/``);
 - ``three/...``: the three.js modules the page imports, copied from ``node_modules`` (``npm ci``

@@ -222,7 +222,7 @@ async function main() {
   controls.target.copy(bodyCentre);
   const reach = Math.max(...[...config.cameras.map((c) => frustumPoints(c, 1).centre), body.min, body.max]
     .map((p) => p.distanceTo(bodyCentre)), 1.0);
-  view.position.copy(bodyCentre).add(new THREE.Vector3(0.55, 0.45, 1).normalize().multiplyScalar(reach * 1.9));
+  view.position.copy(bodyCentre).add(new THREE.Vector3(0.5, 0.55, 1).normalize().multiplyScalar(reach * 1.5));
   view.near = Math.max(0.01, reach / 500);
   view.far = reach * 20 + radius;
   view.updateProjectionMatrix();
