@@ -63,7 +63,12 @@ def find_node_modules() -> Path:
 
 
 def _asset_text(name: str) -> str:
-    return (resources.files("holocap.export") / "viewer" / name).read_text(encoding="utf-8")
+    asset = resources.files("holocap.export") / "viewer" / name
+    try:
+        return asset.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ExportError(f"{asset}: the viewer's page is not installed with holocap (package data "
+                          f"holocap/export/viewer/ missing from this install; reinstall holocap)") from None
 
 
 def three_files(node_modules: Path, sources: list[str]) -> list[str]:
