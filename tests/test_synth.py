@@ -274,3 +274,17 @@ def test_ray_spreads_scenes_over_a_local_instance(model, tmp_path):
     report = generate(tmp_path / "ray", 2, config, seed=1, ray_address="local", progress=False)
     assert report.rendered_frames == 2
     assert all(frame_done_path(tmp_path / "ray" / scene_name(i), 0).exists() for i in range(2))
+    # Each worker renders exactly what one process renders from the same seed.
+    generate(tmp_path / "serial", 2, config, seed=1, progress=False, model=model)
+    for i in range(2):
+        spread, serial = (tmp_path / run / scene_name(i) / "frames" for run in ("ray", "serial"))
+        assert (spread / "000000_cam0.png").read_bytes() == (serial / "000000_cam0.png").read_bytes()
+        for name in ("000000.npz", "000000_cam0.npz"):
+            with np.load(spread / name) as a, np.load(serial / name) as b:
+                assert sorted(a.files) == sorted(b.files)
+                for key in a.files:
+                    if a[key].dtype.kind == "f":
+                        # Ray gives each worker one thread: torch's float32 sums differ in the last bits.
+                        np.testing.assert_allclose(a[key], b[key], rtol=1e-5, atol=1e-6, err_msg=f"{name}:{key}")
+                    else:
+                        np.testing.assert_array_equal(a[key], b[key], err_msg=f"{name}:{key}")

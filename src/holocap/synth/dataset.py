@@ -234,7 +234,7 @@ def generate(out: Path, num_scenes: int, config: SceneConfig, seed: int = 0, ray
         try:
             import ray  # noqa: F401
         except ImportError as exc:
-            raise SynthError("--ray needs Ray, which is not installed: pip install 'ray[default]==2.40.0'") from exc
+            raise SynthError("--ray needs Ray, which is not installed: pip install 'ray==2.60.0' (or pip install -e '.[ray]')") from exc
     _check_manifest(out, manifest)
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "manifest.json", manifest)
@@ -268,7 +268,7 @@ def _generate_ray(out: Path, num_scenes: int, config: SceneConfig, seed: int, ad
     try:
         import ray
     except ImportError as exc:
-        raise SynthError("--ray needs Ray, which is not installed: pip install 'ray[default]==2.40.0'") from exc
+        raise SynthError("--ray needs Ray, which is not installed: pip install 'ray==2.60.0' (or pip install -e '.[ray]')") from exc
     ray.init(address=None if address in ("local", "") else address, ignore_reinit_error=True)
 
     @ray.remote(num_cpus=1)
