@@ -2,7 +2,7 @@
 whether feeding full-resolution frames (face and hand crops cut at full resolution) beats
 downscaled frames, judged by cross-view consistency with the Qualisys calibration.
 
-    .venv/bin/python benchmarks/observe_speed.py [--frames 100] [--max-sides none,960] [--save DIR]
+    .venv/bin/python benchmarks/observe_speed.py [--frames 100] [--max-sides none,960] [--workers 1,2] [--save DIR]
     .venv/bin/python benchmarks/observe_speed.py --detector-only [--frames 100]
 
 For each path: frames per second per view, end to end (decode + detect, no cache), and the
@@ -73,6 +73,7 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--frames", type=int, default=100)
     parser.add_argument("--max-sides", default="none,960")
+    parser.add_argument("--workers", default="2", help="cameras detected at once, e.g. 1,2 to compare")
     parser.add_argument("--detector-only", action="store_true",
                         help="only time detection on pre-decoded frames (best and median of 20-frame chunks)")
     parser.add_argument("--save", type=Path, default=None, help="write each path's Observations here")
@@ -88,14 +89,17 @@ def main() -> None:
     decode_rate = decoded / (time.perf_counter() - began)
     print(f"decode only: {decode_rate:.1f} frames/s ({decoded} frames)")
     results = {"decode_fps": decode_rate}
-    for text in args.max_sides.split(","):
+    runs = [(side, int(workers)) for side in args.max_sides.split(",") for workers in args.workers.split(",")]
+    for text, workers in runs:
         max_side = None if text == "none" else int(text)
         detector = MediaPipeHolistic(max_side=max_side)
-        observations, report = observe(videos, detector, stop=args.frames, cache=False)
+        observations, report = observe(videos, detector, stop=args.frames, cache=False, workers=workers)
         rates = {c.name: c.frames_detected / c.detection_seconds for c in report.cameras}
         total = report.frames_detected / report.detection_seconds
         error = leave_one_out(observations, cameras)
-        line = {"fps_per_view": rates, "fps_overall": total}
+        # fps_overall: view-frames per second of wall time (all cameras); fps_per_view: each camera's
+        # own stream, which runs beside another one when workers > 1.
+        line = {"workers": workers, "wall_s": report.detection_seconds, "fps_per_view": rates, "fps_overall": total}
         for name, _ in observations.landmark_sets:
             part = observations.set_slice(name)
             e = np.linalg.norm(error[:, :, part], axis=-1)
@@ -104,14 +108,14 @@ def main() -> None:
                           "median_px": float(np.nanmedian(e)) if np.isfinite(e).any() else None}
         line["seen"] = [(c.name, c.frames_with_body, c.frames_with_face, c.frames_with_left_hand,
                          c.frames_with_right_hand) for c in report.cameras]
-        results[str(max_side)] = line
-        print(f"max_side={max_side}: {total:.1f} frames/s overall;",
+        results[f"{max_side}/workers={workers}"] = line
+        print(f"max_side={max_side}, workers={workers}: {report.detection_seconds:.1f} s, {total:.1f} frames/s overall;",
               ", ".join(f"{k} {v:.1f}" for k, v in rates.items()))
         print("  " + json.dumps({k: v for k, v in line.items() if k.startswith("mediapipe") or k == "seen"}))
         if args.save is not None:
             args.save.mkdir(parents=True, exist_ok=True)
-            observations.save(args.save / f"demo_max_side_{max_side}.npz")
-            np.save(args.save / f"demo_max_side_{max_side}_loo_error.npy", error)
+            observations.save(args.save / f"demo_max_side_{max_side}_workers_{workers}.npz")
+            np.save(args.save / f"demo_max_side_{max_side}_workers_{workers}_loo_error.npy", error)
     print(json.dumps(results, indent=1))
 
 

@@ -117,6 +117,24 @@ def test_cache_skips_detection_and_an_interrupted_run_resumes(tmp_path):
     assert ranged.calls == 10
 
 
+def test_cameras_in_parallel_match_one_at_a_time_and_an_interrupt_keeps_every_camera(tmp_path):
+    videos = [write_video(tmp_path / f"cam{c}.avi", frames=40 + 5 * c, dark={c + 2}) for c in range(3)]
+    serial, _ = observe(videos, BrightSpotDetector(), cache=False, workers=1)
+    parallel, report = observe(videos, BrightSpotDetector(), cache=False, workers=2)
+    np.testing.assert_array_equal(parallel.visible, serial.visible)
+    np.testing.assert_array_equal(parallel.mean[serial.visible], serial.mean[serial.visible])
+    assert report.frames_detected == 40 + 45 + 50
+    # Interrupted while two cameras run at once: what both had detected is cached, the rest resumes.
+    with pytest.raises(KeyboardInterrupt):
+        observe(videos, BrightSpotDetector(interrupt_after=50), cache_dir=tmp_path / "cache", workers=2)
+    resumed = BrightSpotDetector()
+    observations, report = observe(videos, resumed, cache_dir=tmp_path / "cache", workers=2)
+    cached = [camera.frames_from_cache for camera in report.cameras]
+    assert sum(cached) >= 49 and cached[0] > 0 and cached[1] > 0      # both running cameras kept their frames
+    assert resumed.calls == 135 - sum(cached)                         # nothing redone
+    np.testing.assert_array_equal(observations.visible, serial.visible)
+
+
 def test_bad_inputs_raise_clear_errors_before_any_work(tmp_path):
     good = write_video(tmp_path / "good.avi")
     (tmp_path / "empty.mp4").write_bytes(b"")

@@ -16,9 +16,12 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import queue
 import threading
+import time
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -189,7 +192,7 @@ def _unique_names(names: list[str]) -> list[str]:
 def observe(inputs, detector: LandmarkDetector | None = None, sigma_model: SigmaModel | None = None,
             start: int = 0, stop: int | None = None, stride: int = 1, video: bool = True,
             cache: bool = True, cache_dir: Path | None = None, progress: bool = False,
-            ) -> tuple[Observations, ObserveReport]:
+            workers: int | None = None) -> tuple[Observations, ObserveReport]:
     """Detect landmarks in every input (one camera each) and return ``Observations``.
 
     Args:
@@ -201,13 +204,12 @@ def observe(inputs, detector: LandmarkDetector | None = None, sigma_model: Sigma
         cache: read and write the detection cache; ``cache_dir`` defaults to
             ``<cache root>/observe``.
         progress: show a progress bar with ETA on stderr.
+        workers: cameras detected at once (default: one per CPU core, at most one per camera).
     Raises:
         InputError: an input cannot be opened (before anything is computed).
     Frames that are not decoded (a truncated video, a shorter camera) or where nothing is detected
     are returned with ``visible = False``; the report says which and why.
     """
-    import time
-
     if detector is None:
         from holocap.observe.mediapipe_holistic import MediaPipeHolistic
 
@@ -238,69 +240,96 @@ def observe(inputs, detector: LandmarkDetector | None = None, sigma_model: Sigma
         bar = tqdm(total=sum(expected), unit="frame", desc="observe", dynamic_ncols=True)
         bar.update(sum(min(len(c), e) for c, e in zip(cached, expected)))
     report = ObserveReport(reports)
+    cancel = threading.Event()
+    # One camera per worker: MediaPipe keeps ~1.35 cores busy on one stream, so two streams at once
+    # use the idle rest (32.6 vs 21.3 frames/s on 2 cores, docs/BENCHMARKS.md). Each camera has its
+    # own tracker and cache; results do not depend on the number of workers.
+    workers = max(1, min(len(sources), workers if workers is not None else (os.cpu_count() or 1)))
     began = time.perf_counter()
     try:
-        for source, cam_cache, found, camera in zip(sources, caches, cached, reports):
-            camera.frames_from_cache = len(found)
-            status = cam_cache.status()
-            if status is not None and status.get("complete"):
-                camera.problems.extend(status.get("problems", []))
-                continue
-            resume = 0
-            while resume in found:
-                resume += 1
-            if resume >= camera.frames_expected:
-                cam_cache.finish({"complete": True, "problems": []})
-                continue
-            if bar is not None:
-                bar.set_description(f"observe {camera.name}")
-            rows: list[tuple[int, int, float, FrameDetection]] = []
-            problems: list[str] = []
-            complete = False
-            tracker = detector.open_track(video=video)
-            camera_began = time.perf_counter()
+        with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="observe") as pool:
+            futures = [pool.submit(_observe_camera, source, cam_cache, found, camera, detector, start, stop, stride,
+                                   video, bar, cancel)
+                       for source, cam_cache, found, camera in zip(sources, caches, cached, reports)]
             try:
-                position = resume
-                try:
-                    for frame in _prefetch(source.frames(start + resume * stride, stop, stride)):
-                        try:
-                            detection = tracker(frame.image)
-                        except Exception as error:  # a backend failure on one frame is a "not seen" frame
-                            camera.detector_failures += 1
-                            if camera.detector_failures == 1:
-                                problems.append(f"detector failed on frame {frame.index}: {error}")
-                            detection = detector.empty()
-                        found[position] = (frame.index, frame.timestamp, detection)
-                        rows.append((position, frame.index, frame.timestamp, detection))
-                        report.frames_detected += 1
-                        camera.frames_detected += 1
-                        position += 1
-                        if len(rows) == CHUNK_FRAMES:
-                            cam_cache.write(rows)
-                            rows = []
-                        if bar is not None:
-                            bar.update(1)
-                    complete = True
-                    if getattr(source, "ended_early", False):
-                        problems.append(f"the video stream ended after {start + position * stride} of "
-                                        f"{source.frame_count} declared frames (truncated or corrupt file); "
-                                        f"the later frames are marked not seen")
-                except InputError as error:
-                    problems.append(f"stopped at frame {start + position * stride}: {error.problem}")
-            finally:
-                cam_cache.write(rows)
-                camera.redetections = getattr(tracker, "redetections", 0)
-                camera.side_flips = getattr(tracker, "side_flips", 0)
-                camera.detection_seconds = time.perf_counter() - camera_began
-                tracker.close()
-            camera.problems.extend(problems)
-            # A truncated file is complete once read to its end: re-runs should not retry it.
-            cam_cache.finish({"complete": complete, "problems": problems})
+                for future in futures:
+                    future.result()
+            except BaseException:
+                # The other cameras stop after their current frame, writing what they have; queued ones don't start.
+                cancel.set()
+                for future in futures:
+                    future.cancel()
+                raise
     finally:
         if bar is not None:
             bar.close()
         report.detection_seconds = time.perf_counter() - began
+        report.frames_detected = sum(camera.frames_detected for camera in reports)
     return _assemble(sources, names, cached, expected, start, stride, detector, sigma_model, report), report
+
+
+def _observe_camera(source, cam_cache, found: dict, camera: CameraReport, detector: LandmarkDetector, start: int,
+                    stop: int | None, stride: int, video: bool, bar, cancel: threading.Event) -> None:
+    """Detect one camera's frames after its cached ones into ``found`` (position -> detection),
+    writing the cache in chunks; stops early when ``cancel`` is set (another camera failed)."""
+    camera.frames_from_cache = len(found)
+    if cancel.is_set():
+        return
+    status = cam_cache.status()
+    if status is not None and status.get("complete"):
+        camera.problems.extend(status.get("problems", []))
+        return
+    resume = 0
+    while resume in found:
+        resume += 1
+    if resume >= camera.frames_expected:
+        cam_cache.finish({"complete": True, "problems": []})
+        return
+    if bar is not None:
+        bar.set_description(f"observe {camera.name}")
+    rows: list[tuple[int, int, float, FrameDetection]] = []
+    problems: list[str] = []
+    complete = False
+    tracker = detector.open_track(video=video)
+    camera_began = time.perf_counter()
+    try:
+        position = resume
+        try:
+            for frame in _prefetch(source.frames(start + resume * stride, stop, stride)):
+                try:
+                    detection = tracker(frame.image)
+                except Exception as error:  # a backend failure on one frame is a "not seen" frame
+                    camera.detector_failures += 1
+                    if camera.detector_failures == 1:
+                        problems.append(f"detector failed on frame {frame.index}: {error}")
+                    detection = detector.empty()
+                found[position] = (frame.index, frame.timestamp, detection)
+                rows.append((position, frame.index, frame.timestamp, detection))
+                camera.frames_detected += 1
+                position += 1
+                if len(rows) == CHUNK_FRAMES:
+                    cam_cache.write(rows)
+                    rows = []
+                if bar is not None:
+                    bar.update(1)
+                if cancel.is_set():
+                    return  # the finally below keeps what was detected; the cache stays incomplete
+            complete = True
+            if getattr(source, "ended_early", False):
+                problems.append(f"the video stream ended after {start + position * stride} of "
+                                f"{source.frame_count} declared frames (truncated or corrupt file); "
+                                f"the later frames are marked not seen")
+        except InputError as error:
+            problems.append(f"stopped at frame {start + position * stride}: {error.problem}")
+    finally:
+        cam_cache.write(rows)
+        camera.redetections = getattr(tracker, "redetections", 0)
+        camera.side_flips = getattr(tracker, "side_flips", 0)
+        camera.detection_seconds = time.perf_counter() - camera_began
+        tracker.close()
+    camera.problems.extend(problems)
+    # A truncated file is complete once read to its end: re-runs should not retry it.
+    cam_cache.finish({"complete": complete, "problems": problems})
 
 
 def _assemble(sources, names, cached, expected, start, stride, detector, sigma_model, report) -> Observations:
