@@ -2,7 +2,7 @@
 
     .venv/bin/holocap synth --out out/synth_capture --scenes 2 --views 4 --frames 12 --res 384 \\
         --samples 4 --seed 20260101
-    .venv/bin/python benchmarks/capture_synthetic.py out/synth_capture [--iterations 30]
+    .venv/bin/python benchmarks/capture_synthetic.py out/synth_capture [--iterations 30] [--ablations] [--json F]
 
 For every scene of a ``holocap synth`` dataset (the full benchmark set of
 ``benchmarks/synthetic/make_benchmark_set.py`` works too), MediaPipe Holistic observes each
@@ -14,7 +14,12 @@ truth, in mm:
   similarity per sequence — fitted on the estimated camera centres onto the true ones — maps
   it onto the ground truth, and the MPJPE is measured without any per-frame alignment;
 * every view count: PA-MPJPE (per-frame Procrustes) and the pelvis-aligned MPJPE, the latter in
-  the reference camera's frame.
+  the reference camera's frame; PA-MPVPE of the whole mesh and of body, hands and face (the head),
+  each region aligned on its own.
+
+``--ablations`` adds, with all views and with one view, the paper's ablations (no DNN init, no
+optimisation, uniform σ, no pose prior, no temporal term) and a diagnostic with the true intrinsics
+(how much the field-of-view prior costs).
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ import argparse
 import json
 import os
 import tempfile
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -70,26 +76,71 @@ def errors(estimate: np.ndarray, truth: np.ndarray, world: tuple | None, estimat
         scale, rotation, translation = world
         mapped = scale * estimate @ rotation.T + translation
         result["mpjpe_camera_aligned"] = float(np.linalg.norm(mapped - truth, axis=-1).mean() * 1000)
-    pa = []
-    for a, b in zip(estimate, truth):
-        s, r, t = umeyama(torch.as_tensor(a), torch.as_tensor(b))
-        pa.append(np.linalg.norm((s * torch.as_tensor(a) @ r.T + t).numpy() - b, axis=-1).mean())
-    result["pa_mpjpe"] = float(np.mean(pa) * 1000)
+    result["pa_mpjpe"] = procrustes_error(estimate, truth)
     offset = estimate_in_camera[:, :1] - truth_in_camera[:, :1]
     result["pelvis_aligned_mpjpe"] = float(np.linalg.norm(estimate_in_camera - offset - truth_in_camera,
                                                           axis=-1).mean() * 1000)
     return result
 
 
+def procrustes_error(estimate: np.ndarray, truth: np.ndarray) -> float:
+    """Mean per-point error (mm) after a per-frame similarity alignment of (F, N, 3) points."""
+    errors = []
+    for a, b in zip(estimate, truth):
+        s, r, t = umeyama(torch.as_tensor(a), torch.as_tensor(b))
+        errors.append(np.linalg.norm((s * torch.as_tensor(a) @ r.T + t).numpy() - b, axis=-1).mean())
+    return float(np.mean(errors) * 1000)
+
+
+def vertex_errors(estimate: np.ndarray, truth: np.ndarray, parts: dict[str, list[np.ndarray]]) -> dict[str, float]:
+    """PA-MPVPE (mm) of (F, V, 3) vertices: the whole mesh, and each region aligned on its own (hands: each
+    hand separately, averaged), as whole-body benchmarks do for hands and face."""
+    result = {"pa_mpvpe_full": procrustes_error(estimate, truth)}
+    for name, index_sets in parts.items():
+        result[f"pa_mpvpe_{name}"] = float(np.mean([procrustes_error(estimate[:, i], truth[:, i]) for i in index_sets]))
+    return result
+
+
+def region_vertices(model) -> dict[str, list[np.ndarray]]:
+    """Vertex index sets by holocap.synth's body parts: body (all but head and hands), hands, face (the head)."""
+    from holocap.synth.regions import PART_LABELS, mesh_regions
+
+    part = mesh_regions(model).vertex_part
+    label = np.asarray(PART_LABELS)[part]
+    return {"body": [np.flatnonzero(~np.isin(label, ["head", "left_hand", "right_hand"]))],
+            "hands": [np.flatnonzero(label == "left_hand"), np.flatnonzero(label == "right_hand")],
+            "face": [np.flatnonzero(label == "head")]}
+
+
+def variants(observations, cameras, chosen: list[int], iterations: int, priors: dict, ablations: bool):
+    """(name, observations, options, priors) per run: the full method, and with ``ablations`` the paper's
+    ablations plus the known-intrinsics diagnostic."""
+    full = CaptureOptions(iterations=iterations, estimate_time_offsets=False)
+    yield "full", observations, full, priors
+    if not ablations:
+        return
+    yield "known intrinsics (diagnostic)", observations, replace(full, intrinsics=cameras.K.double().numpy()[chosen]), priors
+    yield "no DNN init", observations, replace(full, initialise_from_detector=False), priors
+    yield "no optimisation", observations, replace(full, optimise=False), priors
+    uniform = np.where(observations.visible, np.nanmedian(observations.sigma[observations.visible]), observations.sigma)
+    yield "uniform sigma", replace(observations, sigma=uniform.astype(observations.sigma.dtype)), full, priors
+    yield "no pose prior", observations, full, {k: v for k, v in priors.items() if k != "pose"}
+    yield "no temporal term", observations, replace(full, weights=replace(full.weights, temporal=0.0)), priors
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("dataset", type=Path)
     parser.add_argument("--iterations", type=int, default=30)
+    parser.add_argument("--ablations", action="store_true",
+                        help="also run the ablations (with all views and with one view)")
+    parser.add_argument("--json", type=Path, default=None, help="write every run's figures here")
     arguments = parser.parse_args()
     model = HumanModel()
     joints = body_joint_set()
+    parts = region_vertices(model)
     priors = default_priors()
-    table: dict[int, list[dict]] = {}
+    table: dict[tuple[int, str], list[dict]] = {}
     with tempfile.TemporaryDirectory() as scratch:
         for scene in sorted(arguments.dataset.glob("scene_*")):
             info = json.loads((scene / "scene.json").read_text())
@@ -97,43 +148,49 @@ def main() -> None:
             names = list(info["camera_names"])
             frames = sorted((scene / "frames").glob("[0-9][0-9][0-9][0-9][0-9][0-9].npz"))
             truth = np.stack([np.load(frame)["body_joints"] for frame in frames]).astype(np.float64)
+            true_vertices = np.stack([np.load(frame)["vertices"] for frame in frames]).astype(np.float64)
             observations, _ = observe(view_folders(scene, names, Path(scratch)), progress=False)
             for count in range(len(names), 0, -1):
                 chosen = list(range(count))
                 subset = observations.select_cameras(chosen)
                 sizes = cameras.image_size.numpy()[chosen]
-                try:
-                    capture = fit_observations(model, subset, sizes, priors=priors,
-                                               options=CaptureOptions(iterations=arguments.iterations,
-                                                                      estimate_time_offsets=False))
-                except Exception as error:  # a failed capture is a result, not a crash of the benchmark
-                    print(f"{scene.name}, {count} views: capture failed: {error}")
-                    continue
-                with torch.no_grad():
-                    estimate = model(capture.params, landmark_sets=[joints], vertices=False).landmarks["body_joints"]
-                estimate = estimate.double().numpy()
-                world = None
-                if len(capture.cameras) >= 3:
-                    true_centres = cameras.select(list(capture.cameras.names)).centers.double()
-                    world = tuple(x.numpy() for x in umeyama(capture.cameras.centers.double(), true_centres))
-                reference = capture.summary["reference_camera"]
-                result = errors(estimate, truth[: len(estimate)], world,
-                                in_camera(estimate, capture.cameras, reference),
-                                in_camera(truth[: len(estimate)], cameras, reference))
-                table.setdefault(count, []).append(result)
-                print(f"{scene.name}, {count} views: " + ", ".join(f"{k} {v:.1f}" for k, v in result.items()),
-                      flush=True)
-    print("| views | MPJPE, camera-aligned (mm) | PA-MPJPE (mm) | pelvis-aligned MPJPE (mm) | sequences |")
-    print("|---:|---:|---:|---:|---:|")
-    for count in sorted(table, reverse=True):
-        rows = table[count]
+                for name, observed, options, used_priors in variants(
+                        subset, cameras, chosen, arguments.iterations, priors,
+                        arguments.ablations and count in (len(names), 1)):
+                    try:
+                        capture = fit_observations(model, observed, sizes, priors=used_priors, options=options)
+                    except Exception as error:  # a failed capture is a result, not a crash of the benchmark
+                        print(f"{scene.name}, {count} views, {name}: capture failed: {error}")
+                        continue
+                    with torch.no_grad():
+                        output = model(capture.params, landmark_sets=[joints])
+                    estimate = output.landmarks["body_joints"].double().numpy()
+                    world = None
+                    if len(capture.cameras) >= 3:
+                        true_centres = cameras.select(list(capture.cameras.names)).centers.double()
+                        world = tuple(x.numpy() for x in umeyama(capture.cameras.centers.double(), true_centres))
+                    reference = capture.summary["reference_camera"]
+                    n = len(estimate)
+                    result = errors(estimate, truth[:n], world, in_camera(estimate, capture.cameras, reference),
+                                    in_camera(truth[:n], cameras, reference))
+                    result.update(vertex_errors(output.vertices.double().numpy(), true_vertices[:n], parts))
+                    result.update(scene=scene.name, views=count, variant=name)
+                    table.setdefault((count, name), []).append(result)
+                    print(f"{scene.name}, {count} views, {name}: "
+                          + ", ".join(f"{k} {v:.1f}" for k, v in result.items() if isinstance(v, float)), flush=True)
+    if arguments.json is not None:
+        arguments.json.write_text(json.dumps([row for rows in table.values() for row in rows], indent=1))
+    keys = ["mpjpe_camera_aligned", "pa_mpjpe", "pelvis_aligned_mpjpe", "pa_mpvpe_full", "pa_mpvpe_body",
+            "pa_mpvpe_hands", "pa_mpvpe_face"]
+    print("| views | variant | " + " | ".join(keys) + " | sequences |")
+    print("|---:|---|" + "---:|" * (len(keys) + 1))
+    for (count, name), rows in sorted(table.items(), key=lambda item: (-item[0][0], item[0][1] != "full")):
 
         def mean(key):
             values = [row[key] for row in rows if key in row]
             return f"{np.mean(values):.1f}" if values else "—"
 
-        print(f"| {count} | {mean('mpjpe_camera_aligned')} | {mean('pa_mpjpe')} | {mean('pelvis_aligned_mpjpe')} "
-              f"| {len(rows)} |")
+        print(f"| {count} | {name} | " + " | ".join(mean(k) for k in keys) + f" | {len(rows)} |")
 
 
 if __name__ == "__main__":

@@ -15,9 +15,11 @@ from holocap.observe import Observations
 from test_fit import look_at_cameras, surface_set
 
 
-def synthetic_capture_problem(model, generator, frames=4, noise_px=0.5):
-    """Three cameras around a person on a floor at y = 0, detections with a 3D world pose."""
+def synthetic_capture_problem(model, generator, frames=4, noise_px=0.5, focal_scale=1.0):
+    """Three cameras around a person on a floor at y = 0, detections with a 3D world pose; lenses
+    ``focal_scale`` × the field-of-view prior's focal length."""
     cameras = look_at_cameras([[0.0, 1.0, 3.2], [2.8, 1.2, 1.3], [-2.6, 0.9, 1.6]], target=(0.0, 0.9, 0.0))
+    cameras.K[:, :2, :2] *= focal_scale
     neutral = model.neutral_params(frames)
     # A smooth motion: one random pose, drifting a little from frame to frame.
     drawn = random_params(model, 2, generator, pose_std=0.1)
@@ -74,6 +76,30 @@ def test_capture_recovers_cameras_and_body_up_to_similarity(model, generator, tm
     torch.testing.assert_close(loaded.params.body_pose, capture.params.body_pose)
     assert loaded.cameras.names == capture.cameras.names
     assert (tmp_path / "out" / "summary.json").exists()
+
+
+def test_known_intrinsics_are_kept_and_the_ablation_switches(model, generator):
+    # Lenses 1.4x longer than the field-of-view prior assumes, given to the capture as known.
+    observations, cameras, truth, sets = synthetic_capture_problem(model, generator, frames=3, focal_scale=1.4)
+    sizes, K = cameras.image_size.numpy(), cameras.K.double().numpy()
+    options = CaptureOptions(iterations=15, estimate_time_offsets=False, intrinsics=K)
+    capture = fit_observations(model, observations, sizes, landmark_sets=sets, options=options)
+    np.testing.assert_allclose(capture.cameras.K.double().numpy(), K, rtol=1e-6)
+    reference = cameras.names.index(capture.summary["reference_camera"])
+    found = capture.cameras.R.double() @ capture.cameras.R[reference].double().T
+    assert roma.rotmat_geodesic_distance(found, cameras.R @ cameras.R[reference].T).max() < np.radians(2.0)
+    assert np.nanmedian(capture.reprojection_error_px) < 3.0
+    with pytest.raises(CaptureError, match="intrinsics: expected one 3x3 matrix per view"):
+        fit_observations(model, observations, sizes, landmark_sets=sets,
+                         options=CaptureOptions(intrinsics=K[:2], estimate_time_offsets=False))
+    # The ablations: no optimisation keeps the initialisation; without the detector's 3D pose it is neutral.
+    initial = fit_observations(model, observations, sizes, landmark_sets=sets,
+                               options=CaptureOptions(optimise=False, estimate_time_offsets=False))
+    assert initial.summary["stages"] == [] and initial.params.body_pose.abs().max() > 0.05
+    neutral = fit_observations(model, observations, sizes, landmark_sets=sets,
+                               options=CaptureOptions(optimise=False, initialise_from_detector=False,
+                                                      estimate_time_offsets=False))
+    assert neutral.params.body_pose.abs().max() == 0.0
 
 
 def test_a_camera_that_never_sees_the_person_is_dropped_and_no_person_is_an_error(model, generator):

@@ -6,7 +6,7 @@ import numpy as np
 import roma
 import torch
 
-from holocap.fit.sync import estimate_offset_frames, estimate_time_offsets
+from holocap.fit.sync import apply_time_offsets, estimate_offset_frames, estimate_time_offsets
 from holocap.fit.world import floor_alignment
 from holocap.observe import Observations
 
@@ -65,6 +65,30 @@ def test_offsets_between_cameras_are_recovered_to_a_subframe():
     offsets, scores = estimate_time_offsets(observations, "body", fps)
     np.testing.assert_allclose(offsets * fps, shifts, atol=0.3)  # a late start adds its delay
     assert (scores[1:] > 0.8).all()
+    # Applied, every camera's frame f shows the reference's instant f; what a camera did not record is not seen.
+    synced = apply_time_offsets(observations, np.array(shifts) / fps, fps)
+    for c, s in enumerate(shifts):
+        seen = synced.visible[:, c, 0]
+        expected_seen = (np.arange(frames) - s >= 0) & (np.arange(frames) - s < frames)
+        np.testing.assert_array_equal(seen, expected_seen)
+        np.testing.assert_allclose(synced.mean[seen, c], base[20:20 + frames][seen] * (1 + 0.3 * c), atol=1.5)
+        np.testing.assert_allclose(synced.timestamps[seen, c], np.arange(frames)[seen] / fps, atol=1e-9)
+
+
+def test_a_subframe_offset_interpolates_between_frames():
+    fps, frames = 30.0, 20
+    track = np.stack([np.linspace(0, 190, frames), np.full(frames, 50.0)], axis=-1)  # 10 px per frame
+    mean = np.stack([track, track], axis=1)[:, :, None]                            # (F, 2, 1, 2)
+    sigma = np.ones((frames, 2, 1))
+    sigma[5, 1] = 4.0
+    observations = Observations(camera_names=["a", "b"], landmark_sets=[("body", 1)], mean=mean, sigma=sigma,
+                                visible=np.ones((frames, 2, 1), dtype=bool),
+                                timestamps=np.tile(np.arange(frames)[:, None] / fps, (1, 2)))
+    synced = apply_time_offsets(observations, np.array([0.0, -0.5 / fps]), fps)   # b started half a frame early
+    np.testing.assert_allclose(synced.mean[:-1, 1, 0, 0], track[:-1, 0] + 5.0)   # read at f + 0.5
+    assert not synced.visible[-1, 1, 0] and synced.visible[:-1, 1, 0].all()
+    assert synced.sigma[4, 1, 0] == 4.0 and synced.sigma[5, 1, 0] == 4.0          # the larger σ of the two
+    np.testing.assert_array_equal(synced.mean[:, 0], mean[:, 0])
 
 
 def test_subframe_refinement():

@@ -9,6 +9,8 @@ shake off so that cameras are static per sequence, as calibrated capture rigs ar
 ``holocap synth --out OUT --scenes 8 --views 4 --frames 60 --res 540 --samples 16 --seed 20260101``:
 rerunning resumes, so it can be built over several sessions (or spread with ``--ray``).
 About 8 * 60 * 4 views * ~6-10 s on a 2-core machine: build it on a bigger one or with Ray.
+``--small`` is the subset a 2-core machine renders in well under an hour (4 sequences x 4 views x
+20 frames, 8 samples, same seed and resolution; a dataset of its own, not a prefix of the full set).
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import argparse
 from pathlib import Path
 
 BENCHMARK = {"scenes": 8, "views": 4, "frames": 60, "res": 540, "samples": 16, "seed": 20260101}
+SMALL = {"scenes": 4, "frames": 20, "samples": 8}
 
 
 def main() -> None:
@@ -24,6 +27,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("data/synth_benchmark"))
     parser.add_argument("--ray", default=None, help="Ray address ('local' starts one)")
     parser.add_argument("--quick", action="store_true", help="a 2 x 2 x 4 frames, 128 px preview with the same seed")
+    parser.add_argument("--small", action="store_true", help="4 x 4 views x 20 frames at 540p, 8 samples")
     args = parser.parse_args()
 
     from holocap.synth import SceneConfig, generate
@@ -31,6 +35,8 @@ def main() -> None:
     spec = dict(BENCHMARK)
     if args.quick:
         spec.update(scenes=2, views=2, frames=4, res=128, samples=4)
+    elif args.small:
+        spec.update(SMALL)
     config = SceneConfig(num_views=spec["views"], num_frames=spec["frames"], resolution=spec["res"],
                          samples=spec["samples"])
     report = generate(args.out, spec["scenes"], config, seed=spec["seed"], ray_address=args.ray)

@@ -21,7 +21,7 @@ from holocap.camera import Cameras, default_intrinsics, load_cameras_json, save_
 from holocap.fit.initialise import (body_poses_in_view, placement_from_view_poses, pose_from_3d_points,
                                     rig_from_view_poses)
 from holocap.fit.solver import FitWeights, Prior, SequenceFit, Stage, StageReport, default_stages
-from holocap.fit.sync import estimate_time_offsets
+from holocap.fit.sync import apply_time_offsets, estimate_time_offsets
 from holocap.fit.world import apply_alignment, floor_alignment
 from holocap.model import HumanModel, HumanParams, LandmarkSet, packaged_landmark_set
 from holocap.model.body_joints import body_joint_set
@@ -54,6 +54,11 @@ class CaptureOptions:
     height: the subject's height in metres, when known: it fixes the scale of the scene.
     fps: frame rate for time offsets (None: from the observations' timestamps).
     estimate_time_offsets: estimate per-camera offsets from 2D motion (several views).
+    intrinsics: (C, 3, 3) known camera matrices, one per input view, instead of the field-of-view
+        prior (``holocap.camera.default_intrinsics``); they are then kept fixed.
+    initialise_from_detector: start from IK on the detector's 3D pose (False: the neutral pose
+        facing the reference camera — the paper's "no DNN init" ablation).
+    optimise: run the staged L-BFGS (False: keep the initialisation — the "no optimisation" ablation).
     """
 
     iterations: int = 30
@@ -61,6 +66,9 @@ class CaptureOptions:
     fps: float | None = None
     estimate_time_offsets: bool = True
     weights: FitWeights = field(default_factory=FitWeights)
+    intrinsics: np.ndarray | None = None
+    initialise_from_detector: bool = True
+    optimise: bool = True
 
 
 @dataclass
@@ -182,7 +190,7 @@ def _initial_params(model, observations, landmark_sets, reference, options, body
     frames = observations.shape[0]
     facing_camera = torch.tensor([[np.pi, 0.0, 0.0]]).repeat(frames, 1)
     initial = model.neutral_params(frames).replace(body_shape=body_shape, global_orient=facing_camera)
-    if observations.world_pose is None:
+    if observations.world_pose is None or not options.initialise_from_detector:
         return initial
     world_set, targets, weights = _world_pose_targets(observations, landmark_sets, reference)
     pose_prior = {"pose": priors["pose"]} if "pose" in priors else None
@@ -208,6 +216,9 @@ def fit_observations(model: HumanModel, observations: Observations, image_sizes:
     start_time = time.perf_counter()
     landmark_sets = landmark_sets or [packaged_landmark_set(name) for name, _ in observations.landmark_sets]
 
+    if options.intrinsics is not None and np.shape(options.intrinsics) != (len(observations.camera_names), 3, 3):
+        raise CaptureError(f"intrinsics: expected one 3x3 matrix per view ({len(observations.camera_names)}), "
+                           f"got an array of shape {np.shape(options.intrinsics)}")
     seen_per_camera = observations.visible.sum(axis=(0, 2))
     if seen_per_camera.max() < MIN_LANDMARKS_PER_CAMERA:
         raise CaptureError("no person was seen in any view")
@@ -224,7 +235,10 @@ def fit_observations(model: HumanModel, observations: Observations, image_sizes:
     # The reference view: the one that sees the most landmarks (the paper: lowest mean σ).
     reference = int(np.argmax(observations.visible.sum(axis=(0, 2))))
 
-    K = torch.stack([default_intrinsics(int(w), int(h)) for w, h in image_sizes])
+    if options.intrinsics is not None:
+        K = torch.as_tensor(np.asarray(options.intrinsics, dtype=np.float64)[kept])
+    else:
+        K = torch.stack([default_intrinsics(int(w), int(h)) for w, h in image_sizes])
     body_shape = (shape_for_height(model, options.height) if options.height is not None
                   else model.neutral_params(1).body_shape)
 
@@ -253,6 +267,8 @@ def fit_observations(model: HumanModel, observations: Observations, image_sizes:
         fps = options.fps or _fps(observations)
         body_set = observations.landmark_sets[0][0]
         time_offsets, _ = estimate_time_offsets(observations, body_set, fps, reference=reference)
+        if np.any(time_offsets != 0.0):
+            observations = apply_time_offsets(observations, time_offsets, fps)
     cameras = Cameras(names=list(names), K=K, dist=torch.zeros(count, 4, dtype=torch.float64),
                       R=torch.as_tensor(R), t=torch.as_tensor(t), image_size=torch.as_tensor(image_sizes),
                       time_offset=torch.as_tensor(time_offsets))
@@ -261,9 +277,11 @@ def fit_observations(model: HumanModel, observations: Observations, image_sizes:
     fit = SequenceFit(model, landmark_sets, observations, cameras, initial, priors, options.weights,
                       reference_camera=reference)
     reports: list[StageReport] = []
-    for stage in default_stages(count, options.iterations):
+    for stage in default_stages(count, options.iterations) if options.optimise else []:
         if options.height is not None:
             stage = _without(stage, "body_shape")
+        if options.intrinsics is not None:
+            stage = _without(stage, "camera_log_focal")
         _tell(progress, stage.name)
         reports.append(fit.run_stage(stage))
         timings[stage.name] = reports[-1].seconds

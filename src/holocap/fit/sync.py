@@ -10,6 +10,8 @@ camera's offset.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from holocap.observe import Observations
@@ -82,3 +84,43 @@ def estimate_time_offsets(observations: Observations, set_name: str, fps: float,
         # times are brought to the common clock by subtracting the lag.
         offsets[camera] = -lag / fps
     return offsets, scores
+
+
+def apply_time_offsets(observations: Observations, offsets: np.ndarray, fps: float) -> Observations:
+    """The observations resampled onto the common clock (that of the frames' index).
+
+    Camera c's frame g shows the instant ``g / fps + offsets[c]``, so its detection for frame f is
+    read at its own (fractional) frame ``g = f - offsets[c] * fps``: linear interpolation between
+    its two nearest frames, seen only where both see the landmark, with the larger of their two σ.
+    Frames outside a camera's recording become not seen. The world pose is resampled the same way.
+
+    Args:
+        offsets: (C,) seconds, as from ``estimate_time_offsets``.
+    """
+    frames = observations.shape[0]
+    mean, sigma = observations.mean.copy(), observations.sigma.copy()
+    visible, timestamps = observations.visible.copy(), observations.timestamps.copy()
+    world = None if observations.world_pose is None else observations.world_pose.copy()
+    target = np.arange(frames, dtype=np.float64)
+    for camera, offset in enumerate(np.asarray(offsets, dtype=np.float64)):
+        if offset == 0.0:
+            continue
+        source = target - offset * fps
+        low = np.floor(source + 1e-6).astype(np.int64)
+        weight = np.clip(source - low, 0.0, 1.0)
+        exact = weight < 1e-6  # an integer shift needs one frame only
+        high = np.where(exact, low, low + 1)
+        inside = (low >= 0) & (high < frames)
+        lo, hi = np.clip(low, 0, frames - 1), np.clip(high, 0, frames - 1)
+        w = weight[:, None]
+        columns = (slice(None), camera)
+        mean[columns] = (1 - w[..., None]) * observations.mean[lo, camera] + w[..., None] * observations.mean[hi, camera]
+        sigma[columns] = np.maximum(observations.sigma[lo, camera], observations.sigma[hi, camera])
+        visible[columns] = observations.visible[lo, camera] & observations.visible[hi, camera] & inside[:, None]
+        timestamps[columns] = ((1 - weight) * observations.timestamps[lo, camera]
+                               + weight * observations.timestamps[hi, camera] + offset)
+        if world is not None:
+            world[columns] = ((1 - w[..., None]) * observations.world_pose[lo, camera]
+                              + w[..., None] * observations.world_pose[hi, camera])
+            world[~inside, camera] = np.nan
+    return replace(observations, mean=mean, sigma=sigma, visible=visible, timestamps=timestamps, world_pose=world)
