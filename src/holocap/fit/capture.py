@@ -21,6 +21,7 @@ from holocap.camera import Cameras, default_intrinsics, load_cameras_json, save_
 from holocap.fit.initialise import (body_poses_in_view, placement_from_view_poses, pose_from_3d_points,
                                     rig_from_view_poses)
 from holocap.fit.solver import FitWeights, Prior, SequenceFit, Stage, StageReport, default_stages
+from holocap.fit.mirror import relabel_swapped_readings
 from holocap.fit.sync import apply_time_offsets, estimate_time_offsets
 from holocap.fit.world import apply_alignment, floor_alignment
 from holocap.model import HumanModel, HumanParams, LandmarkSet, packaged_landmark_set
@@ -234,11 +235,17 @@ def fit_observations(model: HumanModel, observations: Observations, image_sizes:
     names = observations.camera_names
     # The reference view: the one that sees the most landmarks (the paper: lowest mean σ).
     reference = int(np.argmax(observations.visible.sum(axis=(0, 2))))
-
     if options.intrinsics is not None:
         K = torch.as_tensor(np.asarray(options.intrinsics, dtype=np.float64)[kept])
     else:
         K = torch.stack([default_intrinsics(int(w), int(h)) for w, h in image_sizes])
+    observations, swapped = relabel_swapped_readings(observations, landmark_sets, K.numpy(), reference)
+    for camera in np.flatnonzero(swapped.any(axis=0)):
+        message = (f"camera '{names[camera]}': the detector swapped the subject's left and right in "
+                   f"{int(swapped[:, camera].sum())} frame(s) (seen from behind?); relabelled")
+        warnings.warn(message)
+        warnings_list.append(message)
+
     body_shape = (shape_for_height(model, options.height) if options.height is not None
                   else model.neutral_params(1).body_shape)
 
@@ -313,6 +320,8 @@ def fit_observations(model: HumanModel, observations: Observations, image_sizes:
         "world": {"up_from": alignment.source, "floor_contacts": alignment.contacts},
         "height_m": _height(model, params.body_shape),
         "unreliable_frames": [int(f) for f in np.flatnonzero(confidence < 0.5)],
+        "relabelled_frames": {names[c]: [int(f) for f in np.flatnonzero(swapped[:, c])] for c in range(count)
+                              if swapped[:, c].any()},
         "warnings": warnings_list,
     }
     return Capture(params, cameras.to(dtype=torch.float32), confidence, errors,

@@ -1,0 +1,177 @@
+"""Frames in which the detector swapped the subject's left and right: found across views, undone.
+
+Seen from behind, MediaPipe's body model often returns the person as if facing the camera: left
+and right exchanged, the depth turned round. A single view cannot tell (both readings explain the
+image equally; PnP then finds the body turned by ~180°), and the tracker keeps the mistake for as
+long as the person stays turned away, so a rig from such views can put a camera on the wrong side
+of the subject. Across views it shows: the rig is static, so the rotation between any two
+cameras' views of the body — here from the detector's own 3D pose, given in each camera's axes —
+is the same in every frame and one epipolar geometry explains every frame's 2D correspondences
+(``swapped_readings``).
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import replace
+
+import cv2
+import numpy as np
+import roma
+import torch
+
+from holocap.model.landmarks import LandmarkSet
+from holocap.observe import Observations
+
+# A jump of the detector's 3D pose larger than this between two frames is a switch of reading.
+SWITCH_DEGREES = 90.0
+# The other answer must explain this many times more correspondences to replace the detector's.
+MIN_SUPPORT_RATIO = 1.1
+MIN_WORLD_POINTS = 6
+MIN_CORRESPONDENCES = 16
+_SIDE = re.compile(r"(left|right)")
+
+
+def _other_side(text: str) -> str:
+    return _SIDE.sub(lambda match: "right" if match.group(1) == "left" else "left", text)
+
+
+def label_mirror(labels: list[str]) -> np.ndarray:
+    """(N,) index of each label's left/right partner (itself when it has none)."""
+    where = {label: i for i, label in enumerate(labels)}
+    return np.array([where.get(_other_side(label), i) for i, label in enumerate(labels)])
+
+
+def mirror_permutation(landmark_sets: list[LandmarkSet]) -> np.ndarray:
+    """(L,) for the observations' concatenated sets: landmark l of the mirrored labelling is
+    landmark ``perm[l]`` of the detected one. Sets named left/right (the hands) trade places
+    point for point; within a set, labels named left/right (the body's pairs) trade places."""
+    starts = np.cumsum([0] + [len(s) for s in landmark_sets])
+    names = [s.name for s in landmark_sets]
+    permutation = []
+    for k, landmark_set in enumerate(landmark_sets):
+        partner = _other_side(landmark_set.name)
+        if partner != landmark_set.name and partner in names:
+            other = names.index(partner)
+            permutation.append(starts[other] + np.arange(len(landmark_set)))
+        else:
+            permutation.append(starts[k] + label_mirror(list(landmark_set.labels)))
+    return np.concatenate(permutation)
+
+
+def swapped_world_pose(world: np.ndarray, labels: list[str]) -> np.ndarray:
+    """(..., N, 3) the other reading of a hip-centred 3D pose in camera axes: left and right
+    exchanged and the depth turned round (the image positions stay)."""
+    return world[..., label_mirror(labels), :] * np.array([1.0, 1.0, -1.0])
+
+
+def _relative_rotations(source: np.ndarray, target: np.ndarray) -> tuple[torch.Tensor, np.ndarray]:
+    """Rotations (F, 3, 3) with target ≈ R source per frame, and where they are defined (F,)."""
+    both = np.isfinite(source).all(-1) & np.isfinite(target).all(-1)
+    ok = both.sum(-1) >= MIN_WORLD_POINTS
+    weights = torch.as_tensor(both, dtype=torch.float64) + 1e-9
+    rotation, _ = roma.rigid_points_registration(torch.as_tensor(np.nan_to_num(source), dtype=torch.float64),
+                                                 torch.as_tensor(np.nan_to_num(target), dtype=torch.float64),
+                                                 weights=weights)
+    return rotation, ok
+
+
+def epipolar_inliers(reference_pixels: np.ndarray, reference_visible: np.ndarray, pixels: np.ndarray,
+                     visible: np.ndarray, K_reference: np.ndarray, K: np.ndarray, threshold_px: float = 8.0) -> int:
+    """Correspondences, pooled over frames, that one essential matrix explains (RANSAC inliers).
+
+    Args:
+        reference_pixels, pixels: (F, L, 2); reference_visible, visible: (F, L); K: (3, 3) each.
+    """
+    both = reference_visible & visible & np.isfinite(reference_pixels).all(-1) & np.isfinite(pixels).all(-1)
+    if both.sum() < MIN_CORRESPONDENCES:
+        return 0
+    first = cv2.undistortPoints(reference_pixels[both].reshape(-1, 1, 2).astype(np.float64), K_reference, None)
+    second = cv2.undistortPoints(pixels[both].reshape(-1, 1, 2).astype(np.float64), K, None)
+    focal = 0.5 * (K_reference[0, 0] + K[0, 0])
+    _, inliers = cv2.findEssentialMat(first, second, focal=1.0, pp=(0.0, 0.0), method=cv2.RANSAC, prob=0.999,
+                                      threshold=threshold_px / focal)
+    return 0 if inliers is None else int(inliers.sum())
+
+
+def reading_switches(world_pose: np.ndarray, labels: list[str]) -> np.ndarray:
+    """(F,) one view's reading of each frame relative to its first seen frame (True: the other one).
+
+    The subject cannot turn by more than SWITCH_DEGREES between two frames, so a larger jump of the
+    detector's 3D pose that its other reading avoids is a switch of reading. world_pose: (F, N, 3).
+    """
+    relative = np.zeros(len(world_pose), dtype=bool)
+    other = swapped_world_pose(world_pose, labels)
+    previous, state = None, False
+    for frame in range(len(world_pose)):
+        if np.isfinite(world_pose[frame]).all(-1).sum() < MIN_WORLD_POINTS:
+            continue
+        if previous is not None:
+            reading = other[frame] if state else world_pose[frame]
+            flipped = world_pose[frame] if state else other[frame]
+            kept, ok = _relative_rotations(previous[None], reading[None])
+            turned, ok_turned = _relative_rotations(previous[None], flipped[None])
+            angle = float(roma.rotmat_geodesic_distance(kept, torch.eye(3, dtype=torch.float64)[None])[0])
+            angle_turned = float(roma.rotmat_geodesic_distance(turned, torch.eye(3, dtype=torch.float64)[None])[0])
+            if ok[0] and ok_turned[0] and angle > np.radians(SWITCH_DEGREES) and angle_turned < angle:
+                state = not state
+        relative[frame] = state
+        previous = other[frame] if state else world_pose[frame]
+    return relative
+
+
+def swapped_readings(observations: Observations, landmark_sets: list[LandmarkSet], K: np.ndarray,
+                     reference: int) -> np.ndarray:
+    """(F, C) True where a view's reading of a frame is left/right swapped.
+
+    Within a view, switches of reading show as impossible jumps of the detector's 3D pose
+    (``reading_switches``), which leaves one unknown per view: whether its first reading is right.
+    The reference view's is taken as right; for every other view, the answer whose relabelled 2D
+    landmarks one epipolar geometry with the reference explains better wins (``epipolar_inliers``).
+    Views without a 3D pose keep the detector's reading.
+    """
+    frames, count, _ = observations.shape
+    swapped = np.zeros((frames, count), dtype=bool)
+    if observations.world_pose is None:
+        return swapped
+    labels = list(observations.world_pose_labels)
+    for camera in range(count):
+        swapped[:, camera] = reading_switches(observations.world_pose[:, camera], labels)
+    if count < 2:
+        return swapped
+    permutation = mirror_permutation(landmark_sets)
+    used = np.concatenate([np.arange(observations.shape[2])[observations.set_slice(s.name)]
+                           for s in landmark_sets if "face" not in s.name])
+
+    def relabelled(camera: int, reading: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        pixels, visible = observations.mean[:, camera].copy(), observations.visible[:, camera].copy()
+        pixels[reading], visible[reading] = pixels[reading][:, permutation], visible[reading][:, permutation]
+        return pixels[:, used], visible[:, used]
+
+    reference_pixels, reference_visible = relabelled(reference, swapped[:, reference])
+    for camera in range(count):
+        if camera == reference:
+            continue
+        support = [epipolar_inliers(reference_pixels, reference_visible, *relabelled(camera, reading),
+                                    K[reference], K[camera])
+                   for reading in (swapped[:, camera], ~swapped[:, camera])]
+        if support[1] > MIN_SUPPORT_RATIO * max(support[0], 1):
+            swapped[:, camera] = ~swapped[:, camera]
+    return swapped
+
+
+def relabel_swapped_readings(observations: Observations, landmark_sets: list[LandmarkSet], K: np.ndarray,
+                             reference: int) -> tuple[Observations, np.ndarray]:
+    """Observations with every left/right-swapped (frame, view) relabelled (2D landmarks, σ,
+    visibility and 3D pose), and the (F, C) mask of those that were. K: (C, 3, 3)."""
+    swapped = swapped_readings(observations, landmark_sets, K, reference)
+    if not swapped.any():
+        return observations, swapped
+    permutation = mirror_permutation(landmark_sets)
+    mean, sigma, visible = observations.mean.copy(), observations.sigma.copy(), observations.visible.copy()
+    mean[swapped] = mean[swapped][:, permutation]
+    sigma[swapped] = sigma[swapped][:, permutation]
+    visible[swapped] = visible[swapped][:, permutation]
+    world = observations.world_pose.copy()
+    world[swapped] = swapped_world_pose(world[swapped], list(observations.world_pose_labels))
+    return replace(observations, mean=mean, sigma=sigma, visible=visible, world_pose=world), swapped

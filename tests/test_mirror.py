@@ -1,0 +1,56 @@
+"""Left/right swaps of the detector, found across views and undone (holocap.fit.mirror)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from holocap.fit.mirror import (label_mirror, mirror_permutation, reading_switches, relabel_swapped_readings,
+                                swapped_world_pose)
+from holocap.model.landmarks import packaged_landmark_set
+from test_capture import synthetic_capture_problem
+
+
+def test_mirror_permutation_pairs_labels_and_trades_the_hands():
+    assert list(label_mirror(["nose", "left_eye", "right_eye", "left_hip_left", "right_hip_right"])) == [0, 2, 1, 4, 3]
+    sets = [packaged_landmark_set(name) for name in ("mediapipe_body", "mediapipe_left_hand", "mediapipe_right_hand")]
+    permutation = mirror_permutation(sets)
+    body = list(sets[0].labels)
+    assert permutation[body.index("left_wrist")] == body.index("right_wrist")
+    assert permutation[body.index("nose")] == body.index("nose")
+    assert list(permutation[33:54]) == list(range(54, 75)) and list(permutation[54:75]) == list(range(33, 54))
+    assert sorted(permutation) == list(range(75)) and (permutation[permutation] == np.arange(75)).all()
+
+
+def swap_readings(observations, sets, camera: int, frames):
+    """The detector's mistake: in these frames of one view, left and right exchanged, depth turned round."""
+    permutation = mirror_permutation(sets)
+    mean, sigma, visible, world = (observations.mean.copy(), observations.sigma.copy(), observations.visible.copy(),
+                                   observations.world_pose.copy())
+    for f in frames:
+        mean[f, camera], visible[f, camera] = mean[f, camera][permutation], visible[f, camera][permutation]
+        world[f, camera] = swapped_world_pose(world[f, camera], list(observations.world_pose_labels))
+    from dataclasses import replace
+
+    return replace(observations, mean=mean, sigma=sigma, visible=visible, world_pose=world)
+
+
+def test_swapped_frames_of_a_view_are_found_and_relabelled(model, generator):
+    observations, cameras, _, sets = synthetic_capture_problem(model, generator, frames=8)
+    # In cam1's view a swap turns the detector's 3D pose by 117-135° (more than a body turns in a frame).
+    wrong = swap_readings(observations, sets, camera=1, frames=range(3, 8))
+    labels = list(observations.world_pose_labels)
+    assert list(reading_switches(wrong.world_pose[:, 1], labels)) == [False] * 3 + [True] * 5
+    assert not reading_switches(observations.world_pose[:, 1], labels).any()
+    fixed, swapped = relabel_swapped_readings(wrong, sets, cameras.K.numpy(), reference=0)
+    expected = np.zeros((8, 3), dtype=bool)
+    expected[3:, 1] = True
+    np.testing.assert_array_equal(swapped, expected)
+    np.testing.assert_allclose(fixed.mean[fixed.visible], observations.mean[fixed.visible])
+    np.testing.assert_allclose(fixed.world_pose, observations.world_pose, atol=1e-12)
+    # A view read the other way from its first frame on: only the other views can tell.
+    whole = swap_readings(observations, sets, camera=2, frames=range(8))
+    _, swapped = relabel_swapped_readings(whole, sets, cameras.K.numpy(), reference=0)
+    assert swapped[:, 2].all() and not swapped[:, [0, 1]].any()
+    # Correct readings are left alone.
+    _, swapped = relabel_swapped_readings(observations, sets, cameras.K.numpy(), reference=0)
+    assert not swapped.any()
