@@ -1,6 +1,6 @@
 """Real-data benchmark: calibration-free capture of the Pose2Sim demo vs its Qualisys calibration.
 
-    .venv/bin/python benchmarks/capture_pose2sim.py [--out out/pose2sim] [--reuse]
+    .venv/bin/python benchmarks/capture_pose2sim.py [--out out/pose2sim] [--reuse] [--no-time-offsets]
 
 Runs ``holocap capture`` on the 4 demo videos without their calibration (``--reuse`` reads an
 existing OUT/ instead), then compares with the Qualisys calibration
@@ -76,11 +76,13 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=REPO / "out" / "pose2sim")
     parser.add_argument("--reuse", action="store_true", help="read OUT/ instead of capturing again")
     parser.add_argument("--iterations", type=int, default=30)
+    parser.add_argument("--no-time-offsets", action="store_true", help="assume synchronised cameras")
     arguments = parser.parse_args()
     videos = sorted((SAMPLE / "videos").glob("*.mp4"))
     model = HumanModel()
     if not arguments.reuse:
-        capture_inputs(videos, arguments.out, CaptureOptions(iterations=arguments.iterations), model=model)
+        capture_inputs(videos, arguments.out, CaptureOptions(iterations=arguments.iterations,
+                                                                 estimate_time_offsets=not arguments.no_time_offsets), model=model)
     capture = Capture.load(arguments.out)
     observations = Observations.load(arguments.out / "observations.npz")
     # The videos are named cam01..cam04; the calibration's cameras are in the same order.
