@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import math
 import shutil
+import sys
 
 import numpy as np
 import pytest
@@ -128,7 +129,7 @@ def test_identities_cover_sexes_and_ages(model, regions):
     assert min(ages) < 25 and max(ages) > 50
 
 
-def test_bad_requests_are_refused(tmp_path, model):
+def test_bad_requests_are_refused(tmp_path, model, monkeypatch):
     with pytest.raises(SynthError, match="--views"):
         generate(tmp_path / "a", 1, tiny_config(num_views=0), model=model, progress=False)
     with pytest.raises(SynthError, match="--res"):
@@ -138,7 +139,8 @@ def test_bad_requests_are_refused(tmp_path, model):
                  progress=False)
     with pytest.raises(SynthError, match="--scenes"):
         generate(tmp_path / "a", 0, tiny_config(), model=model, progress=False)
-    with pytest.raises(SynthError, match="Ray"):
+    monkeypatch.setitem(sys.modules, "ray", None)  # as if Ray were not installed: `import ray` fails
+    with pytest.raises(SynthError, match="needs Ray, which is not installed"):
         generate(tmp_path / "a", 1, tiny_config(), ray_address="local", model=model, progress=False)
     assert not (tmp_path / "a").exists()
 
