@@ -4,10 +4,10 @@ Seen from behind, MediaPipe's body model often returns the person as if facing t
 and right exchanged, the depth turned round. A single view cannot tell (both readings explain the
 image equally; PnP then finds the body turned by ~180°), and the tracker keeps the mistake for as
 long as the person stays turned away, so a rig from such views can put a camera on the wrong side
-of the subject. Across views it shows: the rig is static, so the rotation between any two
-cameras' views of the body — here from the detector's own 3D pose, given in each camera's axes —
-is the same in every frame and one epipolar geometry explains every frame's 2D correspondences
-(``swapped_readings``).
+of the subject. Two facts undo it (``swapped_readings``): within a view, a switch of reading
+makes the detector's own 3D pose jump by more than a body turns in one frame; across views, the
+rig is static, so one epipolar geometry explains every frame's 2D correspondences with the
+reference view only under the right labelling.
 """
 
 from __future__ import annotations
