@@ -10,7 +10,7 @@ from holocap.cli import app, embedded_sample_videos
 from holocap.fit.capture import Capture
 
 
-def test_capture_of_the_embedded_sample_writes_the_capture_folder(tmp_path):
+def test_capture_of_the_embedded_sample_writes_the_capture_folder(tmp_path, monkeypatch):
     videos = embedded_sample_videos()
     assert [video.name for video in videos] == ["cam01.mp4", "cam02.mp4", "cam03.mp4", "cam04.mp4"]
     out = tmp_path / "capture"
@@ -23,6 +23,19 @@ def test_capture_of_the_embedded_sample_writes_the_capture_folder(tmp_path):
     assert set(summary["timings_s"]) >= {"observe", "initialise", "placement", "body", "cameras", "world", "total"}
     assert (out / "observations.npz").exists() and (out / "cameras.json").exists()
     assert (out / "export" / "capture.glb").stat().st_size > 1_000_000  # the animated, skinned mesh
+    # A re-run of the same command reuses the finished fit; other options fit again.
+    import holocap.fit.capture as capture_module
+
+    def refit(*args, **kwargs):
+        raise AssertionError("fitted again")
+
+    monkeypatch.setattr(capture_module, "fit_observations", refit)
+    command = ["capture", str(videos[0]), str(videos[1]), "--stop", "6", "-o", str(out)]
+    again = CliRunner().invoke(app, [*command, "--iterations", "3"])
+    assert again.exit_code == 0, again.output
+    assert Capture.load(out).params.body_pose.equal(capture.params.body_pose)
+    changed = CliRunner().invoke(app, [*command, "--iterations", "4"])
+    assert isinstance(changed.exception, AssertionError) and "fitted again" in str(changed.exception)
 
 
 def test_capture_of_a_missing_file_says_which(tmp_path):

@@ -6,6 +6,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import os
@@ -399,13 +400,48 @@ def capture_inputs(inputs: list[Path], out: Path, options: CaptureOptions | None
     observe_seconds = time.perf_counter() - observe_start
     out.mkdir(parents=True, exist_ok=True)
     observations.save(out / "observations.npz")
-    model = model or HumanModel()
     image_sizes = np.array([source.size for source in sources])
+    key = fit_key(observations, image_sizes, options or CaptureOptions())
+    finished = _finished_fit(out, key)
+    if finished is not None:
+        logger.info("%s: reusing the finished fit of these observations and options", out)
+        return finished
+    model = model or HumanModel()
     capture = fit_observations(model, observations, image_sizes, priors=default_priors(), options=options,
                                progress=(lambda stage: logger.info("stage %s", stage)) if progress else None)
+    capture.summary["fit_key"] = key
     capture.summary["timings_s"] = {"observe": observe_seconds, **capture.summary["timings_s"]}
     capture.summary["timings_s"]["total"] += observe_seconds
     capture.summary["observe"] = report.lines()
     capture.summary["inputs"] = [str(path) for path in inputs]
     capture.save(out, labels=model.param_labels)
     return capture
+
+
+def fit_key(observations: Observations, image_sizes: np.ndarray, options: CaptureOptions) -> str:
+    """A digest of everything a fit depends on: the observations' contents, image sizes, options
+    and the holocap version (which pins the model and the priors)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    digest = hashlib.sha256()
+    for array in (observations.mean, observations.sigma, observations.visible, observations.timestamps,
+                  observations.world_pose, np.asarray(image_sizes)):
+        if array is not None:
+            digest.update(np.ascontiguousarray(array).tobytes())
+    try:
+        holocap_version = version("holocap")
+    except PackageNotFoundError:
+        holocap_version = "unknown"
+    digest.update(repr((observations.camera_names, observations.landmark_sets, observations.detector, options,
+                        holocap_version)).encode())
+    return digest.hexdigest()[:32]
+
+
+def _finished_fit(out: Path, key: str) -> Capture | None:
+    """The capture already in ``out`` if it was fitted from exactly this (``fit_key``), else None."""
+    try:
+        if json.loads((out / "summary.json").read_text()).get("fit_key") != key:
+            return None
+        return Capture.load(out)
+    except (OSError, ValueError):  # CaptureFileError is a ValueError
+        return None  # absent, unreadable or of another version: fit again
