@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import time
 from pathlib import Path
 
 import roma
@@ -21,16 +20,7 @@ os.environ.setdefault("HOLOCAP_CACHE_DIR", str(Path(__file__).resolve().parents[
 import anny.utils.kinematics as kinematics  # noqa: E402
 
 from holocap.model import HumanModel  # noqa: E402
-
-
-def best_ms(step, repeats: int) -> float:
-    step()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        step()
-        times.append(time.perf_counter() - start)
-    return 1000 * min(times)
+from model_speed import best_ms  # noqa: E402  (this folder is on sys.path when a script here runs)
 
 
 def main() -> None:
