@@ -420,20 +420,21 @@ def capture_inputs(inputs: list[Path], out: Path, options: CaptureOptions | None
 
 def fit_key(observations: Observations, image_sizes: np.ndarray, options: CaptureOptions) -> str:
     """A digest of everything a fit depends on: the observations' contents, image sizes, options
-    and the holocap version (which pins the model and the priors)."""
-    from importlib.metadata import PackageNotFoundError, version
-
+    and holocap itself (its code and its packaged priors and landmark sets, so that a changed
+    checkout fits again even at the same version number)."""
     digest = hashlib.sha256()
     for array in (observations.mean, observations.sigma, observations.visible, observations.timestamps,
                   observations.world_pose, np.asarray(image_sizes)):
         if array is not None:
             digest.update(np.ascontiguousarray(array).tobytes())
-    try:
-        holocap_version = version("holocap")
-    except PackageNotFoundError:
-        holocap_version = "unknown"
-    digest.update(repr((observations.camera_names, observations.landmark_sets, observations.detector, options,
-                        holocap_version)).encode())
+    digest.update(repr((observations.camera_names, observations.landmark_sets, observations.detector,
+                        options)).encode())
+    package = Path(__file__).resolve().parents[1]
+    for path in sorted([*package.rglob("*.py"), *(package / "data" / "priors").rglob("*"),
+                        *(package / "data" / "landmarks").rglob("*")]):
+        if path.is_file():
+            digest.update(path.relative_to(package).as_posix().encode())
+            digest.update(path.read_bytes())
     return digest.hexdigest()[:32]
 
 
