@@ -242,7 +242,7 @@ def observe(inputs, detector: LandmarkDetector | None = None, sigma_model: Sigma
     report = ObserveReport(reports)
     cancel = threading.Event()
     # One camera per worker: MediaPipe keeps ~1.35 cores busy on one stream, so two streams at once
-    # use the idle rest (32.6 vs 21.3 frames/s on 2 cores, docs/BENCHMARKS.md). Each camera has its
+    # use the idle rest (27.4 vs 19.5 view-frames/s end to end on 2 cores, docs/BENCHMARKS.md). Each camera has its
     # own tracker and cache; results do not depend on the number of workers.
     workers = max(1, min(len(sources), workers if workers is not None else (os.cpu_count() or 1)))
     began = time.perf_counter()
