@@ -47,7 +47,9 @@ CAMERA_FOCAL = ("camera_log_focal",)
 class FitWeights:
     """Weights of the energy terms (the landmark term has weight 1)."""
 
-    temporal: float = 1.0e3  # per m² of landmark motion between frames
+    # Per m² of landmark motion between frames. Swept on the Pose2Sim demo (docs/BENCHMARKS.md):
+    # body MPJPE 138 / 85 / 86 / 96 / 117 mm at 0 / 100 / 300 / 1000 / 3000, cameras alike.
+    temporal: float = 3.0e2
     camera_drift: float = 1.0e2  # per m² of camera-centre motion
     priors: dict[str, float] = field(default_factory=lambda: {"pose": 1.0, "shape": 1.0, "expression": 1.0})
     robust_scale: float | None = 3.0  # Cauchy scale on σ-normalised residuals; None for plain least squares
