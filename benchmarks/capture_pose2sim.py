@@ -1,6 +1,6 @@
 """Real-data benchmark: calibration-free capture of the Pose2Sim demo vs its Qualisys calibration.
 
-    .venv/bin/python benchmarks/capture_pose2sim.py [--out out/pose2sim] [--reuse] [--no-time-offsets]
+    .venv/bin/python benchmarks/capture_pose2sim.py [--out out/pose2sim] [--reuse] [--no-time-offsets] [--temporal W]
 
 Runs ``holocap capture`` on the 4 demo videos without their calibration (``--reuse`` reads an
 existing OUT/ instead), then compares with the Qualisys calibration
@@ -32,6 +32,7 @@ os.environ.setdefault("HOLOCAP_CACHE_DIR", str(REPO / ".cache"))
 
 from holocap.camera import load_qualisys_calibration, umeyama  # noqa: E402
 from holocap.fit.capture import Capture, CaptureOptions, capture_inputs  # noqa: E402
+from holocap.fit.solver import FitWeights  # noqa: E402
 from holocap.model import HumanModel, packaged_landmark_set  # noqa: E402
 from holocap.observe import Observations  # noqa: E402
 from holocap.observe.embedding import triangulate_robust  # noqa: E402
@@ -77,12 +78,15 @@ def main() -> None:
     parser.add_argument("--reuse", action="store_true", help="read OUT/ instead of capturing again")
     parser.add_argument("--iterations", type=int, default=30)
     parser.add_argument("--no-time-offsets", action="store_true", help="assume synchronised cameras")
+    parser.add_argument("--temporal", type=float, default=None, help="FitWeights.temporal (default: the shipped one)")
     arguments = parser.parse_args()
     videos = sorted((SAMPLE / "videos").glob("*.mp4"))
     model = HumanModel()
     if not arguments.reuse:
+        weights = FitWeights() if arguments.temporal is None else FitWeights(temporal=arguments.temporal)
         capture_inputs(videos, arguments.out, CaptureOptions(iterations=arguments.iterations,
-                                                                 estimate_time_offsets=not arguments.no_time_offsets), model=model)
+                                                                 estimate_time_offsets=not arguments.no_time_offsets,
+                                                                 weights=weights), model=model)
     capture = Capture.load(arguments.out)
     observations = Observations.load(arguments.out / "observations.npz")
     # The videos are named cam01..cam04; the calibration's cameras are in the same order.
