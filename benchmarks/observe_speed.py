@@ -58,14 +58,19 @@ def detector_only(videos, frames: int, chunk: int = 20) -> dict:
         images = [f.image for f in open_source(video).frames(stop=frames)]
         tracker = detector.open_track()
         tracker(images[0])  # graph start-up
-        rates = []
+        rates, cpu, wall = [], 0.0, 0.0
         for first in range(1, len(images) - chunk + 1, chunk):
-            began = time.perf_counter()
+            began, began_cpu = time.perf_counter(), time.process_time()
             for image in images[first:first + chunk]:
                 tracker(image)
-            rates.append(chunk / (time.perf_counter() - began))
+            seconds = time.perf_counter() - began
+            rates.append(chunk / seconds)
+            cpu, wall = cpu + time.process_time() - began_cpu, wall + seconds
         tracker.close()
-        out[video.stem] = {"best_chunk_fps": max(rates), "median_chunk_fps": float(np.median(rates))}
+        # Cores kept busy by one stream (CPU time of all the process's threads / wall time): what
+        # is left of the machine is what a second camera detected at once can use.
+        out[video.stem] = {"best_chunk_fps": max(rates), "median_chunk_fps": float(np.median(rates)),
+                           "cores_busy": cpu / wall}
     return out
 
 

@@ -241,7 +241,7 @@ def observe(inputs, detector: LandmarkDetector | None = None, sigma_model: Sigma
         bar.update(sum(min(len(c), e) for c, e in zip(cached, expected)))
     report = ObserveReport(reports)
     cancel = threading.Event()
-    # One camera per worker: MediaPipe keeps ~1.35 cores busy on one stream, so two streams at once
+    # One camera per worker: MediaPipe keeps ~1.33 cores busy on one stream, so two streams at once
     # use the idle rest (27.4 vs 19.5 view-frames/s end to end on 2 cores, docs/BENCHMARKS.md). Each camera has its
     # own tracker and cache; results do not depend on the number of workers.
     workers = max(1, min(len(sources), workers if workers is not None else (os.cpu_count() or 1)))
