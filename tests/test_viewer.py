@@ -184,7 +184,7 @@ def run_viewer_check(url: str, *options: str) -> dict:
 def test_viewer_in_chromium(served, viewer_capture, model):
     bones = ["root", "head", "upperarm01.R"]
     report = run_viewer_check(served, "--frames", f"0,{FRAMES - 1}", "--bones", ",".join(bones), "--play-ms", "400")
-    assert report["errors"] == [] and report["failedRequests"] == [], report
+    assert report["errors"] == [] and report["failedRequests"] == [], (report["errors"], report["failedRequests"])
     assert report["ready"] and report["frameCount"] == FRAMES and report["cameras"] == ["front", "side"]
     capture = load_capture(viewer_capture)
     animation = skinned_animation(model, capture.params, capture.timestamps)

@@ -48,15 +48,23 @@ try {
     if (message.type() === 'warning') report.warnings.push(message.text());
   });
   page.on('pageerror', (error) => report.errors.push(`page error: ${error.message}`));
+  // Aborted attempts are judged at the end: the browser aborts video range requests it no longer
+  // needs and retries a request whose keep-alive connection the server closed (seen on a loaded
+  // machine for capture.glb); what counts is a resource that never arrives.
+  const aborted = [];
+  const delivered = new Set();
   page.on('requestfailed', (request) => {
     const failure = request.failure();
-    // A video request the browser itself aborts (it re-requests ranges) is not a failure.
-    if (!(failure && failure.errorText === 'net::ERR_ABORTED' && request.resourceType() === 'media')) {
-      report.failedRequests.push(`${request.url()}: ${failure && failure.errorText}`);
+    const text = failure && failure.errorText;
+    if (text === 'net::ERR_ABORTED') {
+      if (request.resourceType() !== 'media') aborted.push(request.url());
+    } else {
+      report.failedRequests.push(`${request.url()}: ${text}`);
     }
   });
   page.on('response', (response) => {
     if (response.status() >= 400) report.failedRequests.push(`${response.url()}: HTTP ${response.status()}`);
+    else delivered.add(response.url());
   });
   await page.goto(args.url, { waitUntil: 'load' });
   await page.waitForFunction(() => window.holocapViewer && (window.holocapViewer.ready || window.holocapViewer.error),
@@ -101,6 +109,9 @@ try {
       await page.screenshot({ path: args.screenshot });
       report.screenshot = args.screenshot;
     }
+  }
+  for (const url of aborted) {
+    if (!delivered.has(url)) report.failedRequests.push(`${url}: net::ERR_ABORTED, never delivered`);
   }
 } finally {
   if (context) await context.close();

@@ -269,7 +269,18 @@ def _generate_ray(out: Path, num_scenes: int, config: SceneConfig, seed: int, ad
         import ray
     except ImportError as exc:
         raise SynthError("--ray needs Ray, which is not installed: pip install 'ray==2.60.0' (or pip install -e '.[ray]')") from exc
-    ray.init(address=None if address in ("local", "") else address, ignore_reinit_error=True)
+    started = not ray.is_initialized()
+    if started:
+        ray.init(address=None if address in ("local", "") else address)
+    try:
+        return _render_on_ray(ray, out, num_scenes, config, seed, start)
+    finally:
+        if started:
+            ray.shutdown()  # a local instance's worker processes end with the job
+
+
+def _render_on_ray(ray, out: Path, num_scenes: int, config: SceneConfig, seed: int, start: float) -> GenerationReport:
+    """One Ray task per scene; each worker builds its own model."""
 
     @ray.remote(num_cpus=1)
     def work(index: int):
