@@ -15,11 +15,12 @@ truth, in mm:
   it onto the ground truth, and the MPJPE is measured without any per-frame alignment;
 * every view count: PA-MPJPE (per-frame Procrustes) and the pelvis-aligned MPJPE, the latter in
   the reference camera's frame; PA-MPVPE of the whole mesh and of body, hands and face (the head),
-  each region aligned on its own.
+  each region aligned on its own;
+* with several views, the largest error of the cameras' rotations relative to the reference camera.
 
 ``--ablations`` adds, with all views and with one view, the paper's ablations (no DNN init, no
-optimisation, uniform σ, no pose prior, no temporal term) and a diagnostic with the true intrinsics
-(how much the field-of-view prior costs).
+optimisation, uniform σ, no pose prior, no temporal term), holocap's own (no left/right
+relabelling) and a diagnostic with the true intrinsics (how much the field-of-view prior costs).
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import roma
 import torch
 
 REPO = Path(__file__).resolve().parents[1]
@@ -112,6 +114,16 @@ def region_vertices(model) -> dict[str, list[np.ndarray]]:
             "face": [np.flatnonzero(label == "head")]}
 
 
+def rig_rotation_error(estimated, true, reference: str) -> float:
+    """The largest error (degrees) of the cameras' rotations relative to the reference camera —
+    what an uncalibrated rig can be compared on without any alignment."""
+    true = true.select(list(estimated.names))
+    r = estimated.names.index(reference)
+    found = estimated.R.double() @ estimated.R[r].double().T
+    expected = true.R.double() @ true.R[r].double().T
+    return float(np.degrees(roma.rotmat_geodesic_distance(found, expected).max()))
+
+
 def variants(observations, cameras, chosen: list[int], iterations: int, priors: dict, ablations: bool):
     """(name, observations, options, priors) per run: the full method, and with ``ablations`` the paper's
     ablations plus the known-intrinsics diagnostic."""
@@ -122,6 +134,7 @@ def variants(observations, cameras, chosen: list[int], iterations: int, priors: 
     yield "known intrinsics (diagnostic)", observations, replace(full, intrinsics=cameras.K.double().numpy()[chosen]), priors
     yield "no DNN init", observations, replace(full, initialise_from_detector=False), priors
     yield "no optimisation", observations, replace(full, optimise=False), priors
+    yield "no left/right relabelling", observations, replace(full, relabel_swaps=False), priors
     uniform = np.where(observations.visible, np.nanmedian(observations.sigma[observations.visible]), observations.sigma)
     yield "uniform sigma", replace(observations, sigma=uniform.astype(observations.sigma.dtype)), full, priors
     yield "no pose prior", observations, full, {k: v for k, v in priors.items() if k != "pose"}
@@ -174,6 +187,8 @@ def main() -> None:
                     result = errors(estimate, truth[:n], world, in_camera(estimate, capture.cameras, reference),
                                     in_camera(truth[:n], cameras, reference))
                     result.update(vertex_errors(output.vertices.double().numpy(), true_vertices[:n], parts))
+                    if len(capture.cameras) >= 2:
+                        result["rig_rotation_max_deg"] = rig_rotation_error(capture.cameras, cameras, reference)
                     result.update(scene=scene.name, views=count, variant=name)
                     table.setdefault((count, name), []).append(result)
                     print(f"{scene.name}, {count} views, {name}: "
@@ -181,7 +196,7 @@ def main() -> None:
     if arguments.json is not None:
         arguments.json.write_text(json.dumps([row for rows in table.values() for row in rows], indent=1))
     keys = ["mpjpe_camera_aligned", "pa_mpjpe", "pelvis_aligned_mpjpe", "pa_mpvpe_full", "pa_mpvpe_body",
-            "pa_mpvpe_hands", "pa_mpvpe_face"]
+            "pa_mpvpe_hands", "pa_mpvpe_face", "rig_rotation_max_deg"]
     print("| views | variant | " + " | ".join(keys) + " | sequences |")
     print("|---:|---|" + "---:|" * (len(keys) + 1))
     for (count, name), rows in sorted(table.items(), key=lambda item: (-item[0][0], item[0][1] != "full")):

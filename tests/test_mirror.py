@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from holocap.fit.mirror import (label_mirror, mirror_permutation, reading_switches, relabel_swapped_readings,
@@ -28,9 +30,8 @@ def swap_readings(observations, sets, camera: int, frames):
                                    observations.world_pose.copy())
     for f in frames:
         mean[f, camera], visible[f, camera] = mean[f, camera][permutation], visible[f, camera][permutation]
+        sigma[f, camera] = sigma[f, camera][permutation]
         world[f, camera] = swapped_world_pose(world[f, camera], list(observations.world_pose_labels))
-    from dataclasses import replace
-
     return replace(observations, mean=mean, sigma=sigma, visible=visible, world_pose=world)
 
 

@@ -61,6 +61,7 @@ class CaptureOptions:
     initialise_from_detector: start from IK on the detector's 3D pose (False: the neutral pose
         facing the reference camera — the paper's "no DNN init" ablation).
     optimise: run the staged L-BFGS (False: keep the initialisation — the "no optimisation" ablation).
+    relabel_swaps: undo the detector's left/right swaps (``holocap.fit.mirror``) before initialising.
     """
 
     iterations: int = 30
@@ -71,6 +72,7 @@ class CaptureOptions:
     intrinsics: np.ndarray | None = None
     initialise_from_detector: bool = True
     optimise: bool = True
+    relabel_swaps: bool = True
 
 
 @dataclass
@@ -240,7 +242,9 @@ def fit_observations(model: HumanModel, observations: Observations, image_sizes:
         K = torch.as_tensor(np.asarray(options.intrinsics, dtype=np.float64)[kept])
     else:
         K = torch.stack([default_intrinsics(int(w), int(h)) for w, h in image_sizes])
-    observations, swapped = relabel_swapped_readings(observations, landmark_sets, K.numpy(), reference)
+    swapped = np.zeros(observations.visible.shape[:2], dtype=bool)
+    if options.relabel_swaps:
+        observations, swapped = relabel_swapped_readings(observations, landmark_sets, K.numpy(), reference)
     for camera in np.flatnonzero(swapped.any(axis=0)):
         message = (f"camera '{names[camera]}': the detector swapped the subject's left and right in "
                    f"{int(swapped[:, camera].sum())} frame(s) (seen from behind?); relabelled")
