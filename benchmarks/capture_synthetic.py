@@ -16,11 +16,13 @@ truth, in mm:
 * every view count: PA-MPJPE (per-frame Procrustes) and the pelvis-aligned MPJPE, the latter in
   the reference camera's frame; PA-MPVPE of the whole mesh and of body, hands and face (the head),
   each region aligned on its own;
-* with several views, the largest error of the cameras' rotations relative to the reference camera.
+* with several views, the largest error of the cameras' rotations relative to the reference camera;
+  with any, the largest focal-length error (%).
 
 ``--ablations`` adds, with all views and with one view, the paper's ablations (no DNN init, no
 optimisation, uniform σ, no pose prior, no temporal term), holocap's own (no left/right
-relabelling) and a diagnostic with the true intrinsics (how much the field-of-view prior costs).
+relabelling, no self-calibration of the rig) and a diagnostic with the true intrinsics (how much
+the field-of-view prior costs).
 """
 
 from __future__ import annotations
@@ -135,6 +137,7 @@ def variants(observations, cameras, chosen: list[int], iterations: int, priors: 
     yield "no DNN init", observations, replace(full, initialise_from_detector=False), priors
     yield "no optimisation", observations, replace(full, optimise=False), priors
     yield "no left/right relabelling", observations, replace(full, relabel_swaps=False), priors
+    yield "no self-calibration", observations, replace(full, self_calibrate=False), priors
     uniform = np.where(observations.visible, np.nanmedian(observations.sigma[observations.visible]), observations.sigma)
     yield "uniform sigma", replace(observations, sigma=uniform.astype(observations.sigma.dtype)), full, priors
     yield "no pose prior", observations, full, {k: v for k, v in priors.items() if k != "pose"}
@@ -148,6 +151,9 @@ def main() -> None:
     parser.add_argument("--ablations", action="store_true",
                         help="also run the ablations (with all views and with one view)")
     parser.add_argument("--json", type=Path, default=None, help="write every run's figures here")
+    parser.add_argument("--views", type=str, default=None, help="view counts to run, e.g. 4,1 (default: all)")
+    parser.add_argument("--variants", type=str, default=None,
+                        help="comma-separated variant names to run (default: full, and the ablations with --ablations)")
     arguments = parser.parse_args()
     model = HumanModel()
     joints = body_joint_set()
@@ -160,16 +166,22 @@ def main() -> None:
             cameras = load_cameras_json(scene / "cameras.json")
             names = list(info["camera_names"])
             frames = sorted((scene / "frames").glob("[0-9][0-9][0-9][0-9][0-9][0-9].npz"))
+            if len(frames) < info["num_frames"]:
+                print(f"{scene.name}: {len(frames)} of {info['num_frames']} frames rendered, skipped")
+                continue
             truth = np.stack([np.load(frame)["body_joints"] for frame in frames]).astype(np.float64)
             true_vertices = np.stack([np.load(frame)["vertices"] for frame in frames]).astype(np.float64)
             observations, _ = observe(view_folders(scene, names, Path(scratch)), progress=False)
-            for count in range(len(names), 0, -1):
+            counts = range(len(names), 0, -1) if arguments.views is None else map(int, arguments.views.split(","))
+            for count in counts:
                 chosen = list(range(count))
                 subset = observations.select_cameras(chosen)
                 sizes = cameras.image_size.numpy()[chosen]
                 for name, observed, options, used_priors in variants(
                         subset, cameras, chosen, arguments.iterations, priors,
-                        arguments.ablations and count in (len(names), 1)):
+                        (arguments.ablations and count in (len(names), 1)) or arguments.variants is not None):
+                    if arguments.variants is not None and name not in arguments.variants.split(","):
+                        continue
                     try:
                         capture = fit_observations(model, observed, sizes, priors=used_priors, options=options)
                     except Exception as error:  # a failed capture is a result, not a crash of the benchmark
@@ -189,6 +201,9 @@ def main() -> None:
                     result.update(vertex_errors(output.vertices.double().numpy(), true_vertices[:n], parts))
                     if len(capture.cameras) >= 2:
                         result["rig_rotation_max_deg"] = rig_rotation_error(capture.cameras, cameras, reference)
+                    true_focal = cameras.select(list(capture.cameras.names)).focal.double()
+                    result["focal_error_max_percent"] = float(
+                        (capture.cameras.focal.double() / true_focal - 1).abs().max() * 100)
                     result.update(scene=scene.name, views=count, variant=name)
                     table.setdefault((count, name), []).append(result)
                     print(f"{scene.name}, {count} views, {name}: "
@@ -196,7 +211,7 @@ def main() -> None:
     if arguments.json is not None:
         arguments.json.write_text(json.dumps([row for rows in table.values() for row in rows], indent=1))
     keys = ["mpjpe_camera_aligned", "pa_mpjpe", "pelvis_aligned_mpjpe", "pa_mpvpe_full", "pa_mpvpe_body",
-            "pa_mpvpe_hands", "pa_mpvpe_face", "rig_rotation_max_deg"]
+            "pa_mpvpe_hands", "pa_mpvpe_face", "rig_rotation_max_deg", "focal_error_max_percent"]
     print("| views | variant | " + " | ".join(keys) + " | sequences |")
     print("|---:|---|" + "---:|" * (len(keys) + 1))
     for (count, name), rows in sorted(table.items(), key=lambda item: (-item[0][0], item[0][1] != "full")):

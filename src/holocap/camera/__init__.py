@@ -9,6 +9,7 @@ from .cameras import DEFAULT_LONG_SIDE_FOV_DEG, Y_UP_FROM_Z_UP, Cameras, default
 from .files import CameraFileError, load_cameras_json, load_qualisys_calibration, save_cameras_json
 from .pnp import MIN_PNP_POINTS, PnPError, PnPResult, solve_pnp
 from .projection import Projection, distort, project_points
+from .self_calibration import RigRefinement, refine_rig
 
 __all__ = [
     "DEFAULT_LONG_SIDE_FOV_DEG",
@@ -19,6 +20,7 @@ __all__ = [
     "PnPError",
     "PnPResult",
     "Projection",
+    "RigRefinement",
     "average_relative_rotations",
     "average_rotations",
     "default_intrinsics",
@@ -26,6 +28,7 @@ __all__ = [
     "load_cameras_json",
     "load_qualisys_calibration",
     "project_points",
+    "refine_rig",
     "relative_rotations",
     "save_cameras_json",
     "solve_pnp",

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from holocap.camera import Cameras, default_intrinsics, load_cameras_json, save_cameras_json
+from holocap.camera import Cameras, default_intrinsics, load_cameras_json, refine_rig, save_cameras_json
 from holocap.fit.initialise import (body_poses_in_view, placement_from_view_poses, pose_from_3d_points,
                                     rig_from_view_poses)
 from holocap.fit.solver import FitWeights, Prior, SequenceFit, Stage, StageReport, default_stages
@@ -62,6 +62,8 @@ class CaptureOptions:
         facing the reference camera — the paper's "no DNN init" ablation).
     optimise: run the staged L-BFGS (False: keep the initialisation — the "no optimisation" ablation).
     relabel_swaps: undo the detector's left/right swaps (``holocap.fit.mirror``) before initialising.
+    self_calibrate: with several views, refine the initial rig's extrinsics by bundle adjustment
+        of the detections (``holocap.camera.refine_rig``) before the body fit.
     """
 
     iterations: int = 30
@@ -73,6 +75,7 @@ class CaptureOptions:
     initialise_from_detector: bool = True
     optimise: bool = True
     relabel_swaps: bool = True
+    self_calibrate: bool = True
 
 
 @dataclass
@@ -285,6 +288,12 @@ def fit_observations(model: HumanModel, observations: Observations, image_sizes:
                       R=torch.as_tensor(R), t=torch.as_tensor(t), image_size=torch.as_tensor(image_sizes),
                       time_offset=torch.as_tensor(time_offsets))
     timings["initialise"] = time.perf_counter() - stage_start
+    calibration = None
+    if options.self_calibrate and count > 1:
+        _tell(progress, "calibrate")
+        stage_start = time.perf_counter()
+        cameras, calibration = _self_calibrate(observations, cameras, reference)
+        timings["calibrate"] = time.perf_counter() - stage_start
 
     fit = SequenceFit(model, landmark_sets, observations, cameras, initial, priors, options.weights,
                       reference_camera=reference)
@@ -329,8 +338,32 @@ def fit_observations(model: HumanModel, observations: Observations, image_sizes:
                               if swapped[:, c].any()},
         "warnings": warnings_list,
     }
+    if calibration is not None:
+        summary["self_calibration"] = calibration
     return Capture(params, cameras.to(dtype=torch.float32), confidence, errors,
                    observations.timestamps[:, reference].astype(np.float64), summary)
+
+
+def _self_calibrate(observations: Observations, cameras: Cameras, reference: int) -> tuple[Cameras, dict]:
+    """The rig's extrinsics refined by bundle adjustment of every landmark seen in two or more views at once.
+
+    Focal lengths stay as they are (the field-of-view prior or known intrinsics): refining them too
+    from MediaPipe's detections made captures worse (docs/BENCHMARKS.md, "Self-calibration"): the
+    detections' own optimum puts some focal lengths tens of percent off.
+    """
+    frames, count, landmarks = observations.shape
+
+    def tracks(array: np.ndarray) -> np.ndarray:  # (F, C, L, ...) → (F·L, C, ...): one track per landmark and frame
+        return np.swapaxes(array, 1, 2).reshape(frames * landmarks, count, *array.shape[3:])
+
+    try:
+        result = refine_rig(cameras, tracks(observations.mean), tracks(observations.visible),
+                            tracks(observations.sigma), reference=reference, refine_focal=False)
+    except ValueError as error:  # too few landmarks seen twice: keep the PnP rig
+        logger.warning("self-calibration skipped: %s", error)
+        return cameras, {"skipped": str(error)}
+    return result.cameras, {"cost_before": result.cost_before, "cost_after": result.cost_after,
+                            "points": result.points, "evaluations": result.evaluations}
 
 
 def _tell(progress, stage: str) -> None:

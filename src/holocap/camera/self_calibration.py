@@ -1,0 +1,165 @@
+"""Self-calibration of a camera rig from multi-view point tracks (a bundle adjustment).
+
+Landmarks detected in several views at the same instant are points of a rigid scene: whatever
+the person does, each one is a 3D point seen by those cameras. ``refine_rig`` moves every
+camera's extrinsics (but the reference's) and focal length to minimise the σ-normalised,
+robust reprojection error of all such points, each point re-triangulated from the current
+cameras at every evaluation (variable projection: the 3D points are eliminated, which leaves
+7 unknowns per camera instead of thousands of points, and makes the problem small enough for a
+dense Levenberg–Marquardt-like solver with finite differences).
+
+Why on the raw detections rather than on the body model: the model's landmarks carry the
+embedding's systematic errors (centimetres for the body), while a detection is compared here
+only with the other views' detections of the same landmark. The body fit refines the rig
+again afterwards, with the model in the loop.
+
+Gauges: the reference camera's pose fixes the world's rotation and origin; the scale is held by
+keeping the mean distance of the other camera centres to the reference one as it was.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+
+from holocap.camera.cameras import Cameras
+
+# Smallest depth (metres, camera frame) a re-triangulated point may have in a view that sees it;
+# a point behind a camera is clamped there, so its residual is large but finite.
+MIN_DEPTH_M = 1e-3
+
+
+@dataclass
+class RigRefinement:
+    """Result of ``refine_rig``.
+
+    cameras: the refined cameras (same names, image sizes and time offsets).
+    cost_before, cost_after: ½ Σ ρ(r²) of the σ-normalised residuals (ρ: Cauchy) plus ½ Σ of the
+        squared focal-prior residuals.
+    points: how many point tracks were used.
+    evaluations: cost evaluations of the solver.
+    """
+
+    cameras: Cameras
+    cost_before: float
+    cost_after: float
+    points: int
+    evaluations: int
+
+
+def refine_rig(cameras: Cameras, pixels: np.ndarray, visible: np.ndarray, sigma: np.ndarray, reference: int = 0,
+               refine_focal: bool = True, focal_prior_sigma: float = 0.25, robust_scale: float = 3.0,
+               max_points: int = 3000, max_evaluations: int = 60, seed: int = 0) -> RigRefinement:
+    """Refine extrinsics and focal lengths of C cameras from N multi-view point tracks.
+
+    Args:
+        cameras: C initial cameras; their distortion is held fixed (the detections are undistorted
+            once with the initial intrinsics).
+        pixels: (N, C, 2) detections of each track in each view (pixels).
+        visible: (N, C) bool; tracks seen by fewer than 2 views are ignored.
+        sigma: (N, C) standard deviation of each detection (pixels).
+        reference: the camera whose pose stays fixed.
+        refine_focal: also refine each camera's focal length (aspect ratio and principal point kept).
+        focal_prior_sigma: standard deviation of log focal around its initial value (0.25: ±25%),
+            so a view that barely constrains its focal length keeps the initial one.
+        robust_scale: Cauchy scale of the σ-normalised residuals.
+        max_points: tracks used at most (a seeded random subset beyond that).
+        max_evaluations: cost evaluations at most.
+    Returns:
+        the refined cameras and the cost before and after.
+    """
+    count = len(cameras)
+    visible = np.asarray(visible, bool) & np.isfinite(pixels).all(-1) & (np.asarray(sigma) > 0)
+    tracks = np.flatnonzero(visible.sum(1) >= 2)
+    if count < 2 or len(tracks) < 10:
+        raise ValueError(f"refine_rig: needs 2 or more cameras and 10 or more tracks seen twice, "
+                         f"got {count} cameras and {len(tracks)} tracks")
+    if len(tracks) > max_points:
+        tracks = np.sort(np.random.default_rng(seed).choice(tracks, max_points, replace=False))
+    visible = visible[tracks]
+    weights = np.where(visible, 1.0 / np.where(visible, sigma[tracks], 1.0), 0.0)  # (N, C)
+
+    K0 = cameras.K.detach().cpu().double().numpy()
+    R0 = cameras.R.detach().cpu().double().numpy()
+    t0 = cameras.t.detach().cpu().double().numpy()
+    dist = cameras.dist.detach().cpu().double().numpy()
+    ideal = _undistorted_pixels(np.nan_to_num(pixels[tracks]), K0, dist)  # (N, C, 2)
+    centres0 = -np.einsum("cji,cj->ci", R0, t0)
+    baseline0 = _mean_baseline(centres0, reference)
+    moving = np.ones(count, bool)
+    moving[reference] = False
+
+    def unpack(x: np.ndarray):
+        x = x.reshape(count, 7)
+        rotvec = np.where(moving[:, None], x[:, :3], 0.0)
+        R = Rotation.from_rotvec(rotvec).as_matrix() @ R0
+        centres = centres0 + np.where(moving[:, None], x[:, 3:6], 0.0)
+        relative = centres - centres[reference]
+        centres = centres[reference] + relative * (baseline0 / _mean_baseline(centres, reference))
+        t = -np.einsum("cij,cj->ci", R, centres)
+        log_focal = x[:, 6] if refine_focal else np.zeros(count)
+        K = K0.copy()
+        K[:, :2, :2] *= np.exp(log_focal)[:, None, None]
+        return K, R, t, log_focal
+
+    def residuals(x: np.ndarray) -> np.ndarray:
+        K, R, t, log_focal = unpack(x)
+        P = K @ np.concatenate([R, t[:, :, None]], axis=2)  # (C, 3, 4)
+        points = _triangulate(P, ideal, weights)
+        projected = np.einsum("cij,ncj->nci", P[:, :, :3], points[:, None, :].repeat(count, 1)) + P[None, :, :, 3]
+        depth = np.maximum(projected[..., 2:], MIN_DEPTH_M)
+        error = ((projected[..., :2] / depth - ideal) * weights[..., None]).ravel()
+        # The Cauchy loss is applied here, not by the solver, so that it spares the focal prior
+        # (a robust prior would let a poorly constrained focal length run away): each residual r
+        # becomes sign(r)·√(s² log(1 + r²/s²)), whose square is the Cauchy cost.
+        robust = np.sign(error) * robust_scale * np.sqrt(np.log1p((error / robust_scale) ** 2))
+        prior = log_focal / focal_prior_sigma if refine_focal else np.zeros(0)
+        return np.concatenate([robust, prior])
+
+    x0 = np.zeros(7 * count)
+    scale = np.tile(np.r_[[1e-2] * 3, [1e-2 * baseline0] * 3, [1e-2]], count)
+    solution = least_squares(residuals, x0, method="trf", x_scale=scale, max_nfev=max_evaluations)
+    K, R, t, _ = unpack(solution.x)
+    dtype = cameras.dtype
+    refined = Cameras(names=list(cameras.names), K=torch.as_tensor(K, dtype=dtype), dist=cameras.dist,
+                      R=torch.as_tensor(R, dtype=dtype), t=torch.as_tensor(t, dtype=dtype),
+                      image_size=cameras.image_size, time_offset=cameras.time_offset)
+    return RigRefinement(refined, float(0.5 * (residuals(x0) ** 2).sum()), float(solution.cost), len(tracks),
+                         int(solution.nfev))
+
+
+def _mean_baseline(centres: np.ndarray, reference: int) -> float:
+    others = np.delete(centres, reference, axis=0)
+    return float(np.linalg.norm(others - centres[reference], axis=1).mean())
+
+
+def _undistorted_pixels(pixels: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """(N, C, 2) pixels with each view's lens distortion removed (ideal pinhole pixels, same K)."""
+    if not np.any(dist):
+        return pixels.astype(np.float64)
+    import cv2
+
+    ideal = np.empty(pixels.shape, np.float64)
+    for c in range(pixels.shape[1]):
+        points = np.ascontiguousarray(pixels[:, c], np.float64).reshape(-1, 1, 2)
+        ideal[:, c] = cv2.undistortPoints(points, K[c], dist[c], P=K[c]).reshape(-1, 2)
+    return ideal
+
+
+def _triangulate(P: np.ndarray, pixels: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """(N, 3) points from (C, 3, 4) projections, (N, C, 2) pixels and (N, C) weights.
+
+    Weighted linear least squares on the DLT rows with the point's last coordinate fixed to 1,
+    solved through 3 × 3 normal equations for all points at once: far faster than N SVDs, which
+    matters because the rig refinement triangulates every point at every cost evaluation.
+    """
+    rows_x = pixels[..., 0, None] * P[None, :, 2] - P[None, :, 0]  # (N, C, 4)
+    rows_y = pixels[..., 1, None] * P[None, :, 2] - P[None, :, 1]
+    rows = np.concatenate([rows_x, rows_y], axis=1) * np.concatenate([weights, weights], axis=1)[..., None]
+    A, b = rows[..., :3], -rows[..., 3]
+    normal = np.einsum("nki,nkj->nij", A, A)
+    return np.linalg.solve(normal, np.einsum("nki,nk->ni", A, b)[..., None])[..., 0]
