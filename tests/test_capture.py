@@ -8,7 +8,7 @@ import roma
 import torch
 
 from holocap.camera import umeyama
-from holocap.fit.capture import Capture, CaptureError, CaptureOptions, fit_observations
+from holocap.fit.capture import Capture, CaptureError, CaptureOptions, fit_observations, window_spans
 from holocap.model.body_joints import body_joint_set
 from holocap.model.sampling import random_params
 from holocap.observe import Observations
@@ -120,3 +120,32 @@ def test_a_camera_that_never_sees_the_person_is_dropped_and_no_person_is_an_erro
                           observations.sigma, np.zeros_like(visible), observations.timestamps)
     with pytest.raises(CaptureError, match="no person"):
         fit_observations(model, nobody, cameras.image_size.numpy(), landmark_sets=sets)
+
+
+def test_window_spans_cover_the_sequence_with_the_overlap():
+    assert window_spans(10, 6, 2) == [(0, 6), (4, 10)]
+    assert window_spans(11, 4, 1) == [(0, 4), (3, 7), (6, 10), (9, 11)]
+    assert window_spans(5, 8, 2) == [(0, 5)]
+    with pytest.raises(ValueError, match="overlap must be in"):
+        window_spans(10, 4, 4)
+
+
+def test_a_long_capture_in_windows_matches_the_truth_and_joins_smoothly(model, generator):
+    observations, cameras, truth, sets = synthetic_capture_problem(model, generator, frames=10)
+    options = CaptureOptions(iterations=20, estimate_time_offsets=False, window=6, overlap=2)
+    capture = fit_observations(model, observations, cameras.image_size.numpy(), landmark_sets=sets, options=options)
+    assert [w["frames"] for w in capture.summary["windows"]] == [[0, 6], [4, 10]]
+    joints = body_joint_set()
+    with torch.no_grad():
+        estimate = model(capture.params, landmark_sets=[joints], vertices=False).landmarks["body_joints"].double()
+        expected = model(truth, landmark_sets=[joints], vertices=False).landmarks["body_joints"].double()
+    scale, rotation, translation = umeyama(estimate.reshape(-1, 3), expected.reshape(-1, 3))
+    aligned = (scale * estimate.reshape(-1, 3) @ rotation.T + translation).reshape(estimate.shape)
+    per_frame = (aligned - expected).norm(dim=-1).mean(dim=-1)
+    assert per_frame.max() < 0.015, per_frame  # every frame, the cross-faded ones (4, 5) included
+    # The joins are as smooth as the motion: no jump between frames larger than the truth's.
+    assert (aligned[1:] - aligned[:-1]).norm(dim=-1).max() < (expected[1:] - expected[:-1]).norm(dim=-1).max() + 0.01
+    assert np.nanmedian(capture.reprojection_error_px) < 3.0
+    with pytest.raises(CaptureError, match="window overlap must be in"):
+        fit_observations(model, observations, cameras.image_size.numpy(), landmark_sets=sets,
+                         options=CaptureOptions(window=4, overlap=4))

@@ -223,6 +223,8 @@ def capture(
     out: Path = typer.Option(Path("out/capture"), "-o", "--out", help="Folder for the results."),
     height: float = typer.Option(None, min=0.5, max=2.5, help="The subject's height in metres, if known."),
     iterations: int = typer.Option(30, min=1, help="L-BFGS iterations per stage (the body stage gets twice)."),
+    window: int = typer.Option(200, min=10, help="Longer videos are fitted in windows of this many frames."),
+    overlap: int = typer.Option(20, min=0, help="Frames shared by consecutive windows (cross-faded)."),
     stop: int = typer.Option(None, min=2, help="Use only the first STOP frames of every input."),
 ) -> None:
     """Capture the person: observe, initialise, calibrate, fit, and write OUT/ (docs/FORMAT.md).
@@ -238,8 +240,8 @@ def capture(
     inputs = inputs or embedded_sample_videos()
     try:
         model = HumanModel()
-        result = capture_inputs(inputs, out, CaptureOptions(iterations=iterations, height=height), model=model,
-                                stop=stop)
+        options = CaptureOptions(iterations=iterations, height=height, window=window, overlap=overlap)
+        result = capture_inputs(inputs, out, options, model=model, stop=stop)
         animation = export_capture(out, "glb", model=model)  # what animators open first
     except (InputError, CaptureError, LandmarkSetError, ExportError) as error:
         typer.echo(f"error: {error}", err=True)

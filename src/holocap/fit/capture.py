@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import roma
 import torch
 
 from holocap.camera import Cameras, default_intrinsics, load_cameras_json, refine_rig, save_cameras_json
@@ -26,6 +27,7 @@ from holocap.fit.mirror import relabel_swapped_readings
 from holocap.fit.sync import apply_time_offsets, estimate_time_offsets
 from holocap.fit.world import apply_alignment, floor_alignment
 from holocap.model import HumanModel, HumanParams, LandmarkSet, packaged_landmark_set
+from holocap.model.params import PARAM_GROUP_BY_NAME
 from holocap.model.body_joints import body_joint_set
 from holocap.atomic import write_text_atomic
 from holocap.npzfile import read_npz, write_npz_atomic
@@ -64,6 +66,9 @@ class CaptureOptions:
     relabel_swaps: undo the detector's left/right swaps (``holocap.fit.mirror``) before initialising.
     self_calibrate: with several views, refine the initial rig's extrinsics by bundle adjustment
         of the detections (``holocap.camera.refine_rig``) before the body fit.
+    window, overlap: a sequence longer than ``window`` frames is fitted in windows of that many
+        frames sharing ``overlap`` (memory bounded by the window; rig and shape from a first pass
+        over frames spread across the whole sequence); None fits every frame at once.
     """
 
     iterations: int = 30
@@ -76,6 +81,8 @@ class CaptureOptions:
     optimise: bool = True
     relabel_swaps: bool = True
     self_calibrate: bool = True
+    window: int | None = 200
+    overlap: int = 20
 
 
 @dataclass
@@ -226,6 +233,9 @@ def fit_observations(model: HumanModel, observations: Observations, image_sizes:
     if options.intrinsics is not None and np.shape(options.intrinsics) != (len(observations.camera_names), 3, 3):
         raise CaptureError(f"intrinsics: expected one 3x3 matrix per view ({len(observations.camera_names)}), "
                            f"got an array of shape {np.shape(options.intrinsics)}")
+    if options.window is not None and not 0 <= options.overlap < options.window:
+        raise CaptureError(f"window overlap must be in [0, window): got overlap {options.overlap} "
+                           f"for a window of {options.window} frames")
     seen_per_camera = observations.visible.sum(axis=(0, 2))
     if seen_per_camera.max() < MIN_LANDMARKS_PER_CAMERA:
         raise CaptureError("no person was seen in any view")
@@ -254,29 +264,6 @@ def fit_observations(model: HumanModel, observations: Observations, image_sizes:
         warnings.warn(message)
         warnings_list.append(message)
 
-    body_shape = (shape_for_height(model, options.height) if options.height is not None
-                  else model.neutral_params(1).body_shape)
-
-    _tell(progress, "initialise")
-    stage_start = time.perf_counter()
-    initial = _initial_params(model, observations, landmark_sets, reference, options, body_shape, priors)
-    body_frame = initial.replace(global_orient=torch.zeros_like(initial.global_orient),
-                                 transl=torch.zeros_like(initial.transl))
-    with torch.no_grad():
-        output = model(body_frame, landmark_sets=landmark_sets, vertices=False)
-    body_points = torch.cat([output.landmarks[s.name] for s in landmark_sets], dim=1).double().numpy()
-    views = [body_poses_in_view(body_points, observations.mean[:, c], observations.visible[:, c], K[c].numpy())
-             for c in range(count)]
-    if not views[reference].ok.any():
-        raise CaptureError(f"the body could not be placed in the reference view '{names[reference]}'")
-    R, t, support = rig_from_view_poses(views, reference=reference)
-    for camera in np.flatnonzero(support == 0):
-        if camera != reference:
-            message = f"camera '{names[camera]}' shares no frame with the reference view: its pose is a guess"
-            warnings.warn(message)
-            warnings_list.append(message)
-    global_orient, transl = placement_from_view_poses(views[reference])
-    initial = initial.replace(global_orient=global_orient, transl=transl)
     time_offsets = np.zeros(count)
     if options.estimate_time_offsets and count > 1:
         fps = options.fps or _fps(observations)
@@ -284,50 +271,34 @@ def fit_observations(model: HumanModel, observations: Observations, image_sizes:
         time_offsets, _ = estimate_time_offsets(observations, body_set, fps, reference=reference)
         if np.any(time_offsets != 0.0):
             observations = apply_time_offsets(observations, time_offsets, fps)
-    cameras = Cameras(names=list(names), K=K, dist=torch.zeros(count, 4, dtype=torch.float64),
-                      R=torch.as_tensor(R), t=torch.as_tensor(t), image_size=torch.as_tensor(image_sizes),
-                      time_offset=torch.as_tensor(time_offsets))
-    timings["initialise"] = time.perf_counter() - stage_start
-    calibration = None
-    if options.self_calibrate and count > 1:
-        _tell(progress, "calibrate")
-        stage_start = time.perf_counter()
-        cameras, calibration = _self_calibrate(observations, cameras, reference)
-        timings["calibrate"] = time.perf_counter() - stage_start
+    body_shape = (shape_for_height(model, options.height) if options.height is not None
+                  else model.neutral_params(1).body_shape)
+    span = _SpanProblem(model, landmark_sets, priors, options, K, reference, image_sizes, time_offsets, progress,
+                        timings, warnings_list)
+    window = options.window
+    if window is None or frames <= window:
+        fitted = span.fit(observations, body_shape)
+        params, cameras, windows = fitted.params, fitted.cameras, []
+    else:
+        params, cameras, fitted, windows = _fit_in_windows(span, observations, body_shape, window, options.overlap)
 
-    fit = SequenceFit(model, landmark_sets, observations, cameras, initial, priors, options.weights,
-                      reference_camera=reference)
-    reports: list[StageReport] = []
-    for stage in default_stages(count, options.iterations) if options.optimise else []:
-        if options.height is not None:
-            stage = _without(stage, "body_shape")
-        if options.intrinsics is not None:
-            stage = _without(stage, "camera_log_focal")
-        _tell(progress, stage.name)
-        reports.append(fit.run_stage(stage))
-        timings[stage.name] = reports[-1].seconds
-
-    params = fit.params().map(lambda value: value.detach())
-    params = params.replace(expression=params.expression.clamp(0.0, 1.0))
-    cameras = fit.cameras()
     _tell(progress, "world")
     stage_start = time.perf_counter()
     soles, joints = sole_landmark_set(model), body_joint_set()
-    with torch.no_grad():
-        output = model(params, landmark_sets=[soles, joints], vertices=False)
-    joint_points = output.landmarks["body_joints"].double().numpy()
-    alignment = floor_alignment(output.landmarks["soles"].double().numpy(),
+    points = _landmarks_in_chunks(model, params, [soles, joints], window or frames)
+    joint_points = points["body_joints"].double().numpy()
+    alignment = floor_alignment(points["soles"].double().numpy(),
                                 joint_points[:, joints.index("head")], joint_points[:, joints.index("pelvis")])
-    params, cameras = apply_alignment(alignment, params, cameras.to(dtype=torch.float64))
     timings["world"] = time.perf_counter() - stage_start
 
-    errors, confidence = _quality(fit, observations, options.weights.robust_scale)
+    errors, confidence = _quality_in_chunks(span, observations, cameras, params, window or frames)
+    params, cameras = apply_alignment(alignment, params, cameras.to(dtype=torch.float64))
     timings["total"] = time.perf_counter() - start_time
     summary = {
         "frames": frames, "cameras": list(names), "reference_camera": names[reference],
         "timings_s": timings,
         "stages": [{"name": r.name, "energy_before": r.energy_before, "energy_after": r.energy_after,
-                    "terms": r.terms, "seconds": r.seconds} for r in reports],
+                    "terms": r.terms, "seconds": r.seconds} for r in fitted.reports],
         "reprojection_error_px": {name: float(np.nanmedian(errors[:, c])) if np.isfinite(errors[:, c]).any()
                                   else None for c, name in enumerate(names)},
         "time_offsets_s": {name: float(offset) for name, offset in zip(names, time_offsets)},
@@ -338,10 +309,215 @@ def fit_observations(model: HumanModel, observations: Observations, image_sizes:
                               if swapped[:, c].any()},
         "warnings": warnings_list,
     }
-    if calibration is not None:
-        summary["self_calibration"] = calibration
+    if fitted.calibration is not None:
+        summary["self_calibration"] = fitted.calibration
+    if windows:
+        summary["windows"] = windows
     return Capture(params, cameras.to(dtype=torch.float32), confidence, errors,
                    observations.timestamps[:, reference].astype(np.float64), summary)
+
+
+@dataclass
+class _SpanFit:
+    """One fitted span of frames: parameters (detached), cameras, stage reports, self-calibration."""
+
+    params: HumanParams
+    cameras: Cameras
+    reports: list[StageReport]
+    calibration: dict | None
+
+
+@dataclass
+class _SpanProblem:
+    """What every span of a capture shares: model, landmark sets, priors, options, intrinsics, reference."""
+
+    model: HumanModel
+    landmark_sets: list[LandmarkSet]
+    priors: dict[str, Prior]
+    options: CaptureOptions
+    K: torch.Tensor
+    reference: int
+    image_sizes: np.ndarray
+    time_offsets: np.ndarray
+    progress: object
+    timings: dict
+    warnings: list[str]
+
+    def fit(self, observations: Observations, body_shape: torch.Tensor, cameras: Cameras | None = None) -> _SpanFit:
+        """Initialise and fit one span of frames.
+
+        Without ``cameras``, the rig is initialised (PnP, rotation averaging, self-calibration) and
+        refined with the body, and the body shape is fitted (unless the height fixes it). With
+        ``cameras`` (a window of a long capture), they and ``body_shape`` stay fixed.
+        """
+        options, reference, K = self.options, self.reference, self.K
+        frames, count, _ = observations.shape
+        names = observations.camera_names
+        self._tell("initialise")
+        stage_start = time.perf_counter()
+        initial = _initial_params(self.model, observations, self.landmark_sets, reference, options, body_shape,
+                                  self.priors)
+        if cameras is not None:
+            initial = initial.replace(body_shape=body_shape)
+        body_frame = initial.replace(global_orient=torch.zeros_like(initial.global_orient),
+                                     transl=torch.zeros_like(initial.transl))
+        with torch.no_grad():
+            output = self.model(body_frame, landmark_sets=self.landmark_sets, vertices=False)
+        body_points = torch.cat([output.landmarks[s.name] for s in self.landmark_sets], dim=1).double().numpy()
+        views_to_place = range(count) if cameras is None else [reference]
+        views = {c: body_poses_in_view(body_points, observations.mean[:, c], observations.visible[:, c],
+                                       K[c].numpy()) for c in views_to_place}
+        if not views[reference].ok.any():
+            raise CaptureError(f"the body could not be placed in the reference view '{names[reference]}'")
+        calibration = None
+        if cameras is None:
+            R, t, support = rig_from_view_poses([views[c] for c in range(count)], reference=reference)
+            for camera in np.flatnonzero(support == 0):
+                if camera != reference:
+                    self._warn(f"camera '{names[camera]}' shares no frame with the reference view: its pose is a guess")
+            cameras = Cameras(names=list(names), K=K, dist=torch.zeros(count, 4, dtype=torch.float64),
+                              R=torch.as_tensor(R), t=torch.as_tensor(t),
+                              image_size=torch.as_tensor(self.image_sizes),
+                              time_offset=torch.as_tensor(self.time_offsets))
+            fixed = False
+        else:
+            fixed = True
+        global_orient, transl = placement_from_view_poses(views[reference])
+        initial = initial.replace(global_orient=global_orient, transl=transl)
+        self._time("initialise", stage_start)
+        if not fixed and options.self_calibrate and count > 1:
+            self._tell("calibrate")
+            stage_start = time.perf_counter()
+            cameras, calibration = _self_calibrate(observations, cameras, reference)
+            self._time("calibrate", stage_start)
+
+        fit = SequenceFit(self.model, self.landmark_sets, observations, cameras, initial, self.priors,
+                          options.weights, reference_camera=reference)
+        reports: list[StageReport] = []
+        for stage in default_stages(count, options.iterations) if options.optimise else []:
+            if fixed and stage.name == "cameras":
+                continue
+            if options.height is not None or fixed:
+                stage = _without(stage, "body_shape")
+            if options.intrinsics is not None:
+                stage = _without(stage, "camera_log_focal")
+            self._tell(stage.name)
+            reports.append(fit.run_stage(stage))
+            self.timings[stage.name] = self.timings.get(stage.name, 0.0) + reports[-1].seconds
+        params = fit.params().map(lambda value: value.detach())
+        params = params.replace(expression=params.expression.clamp(0.0, 1.0))
+        return _SpanFit(params, cameras if fixed else fit.cameras(), reports, calibration)
+
+    def _tell(self, stage: str) -> None:
+        _tell(self.progress, stage)
+
+    def _time(self, stage: str, since: float) -> None:
+        self.timings[stage] = self.timings.get(stage, 0.0) + time.perf_counter() - since
+
+    def _warn(self, message: str) -> None:
+        warnings.warn(message)
+        self.warnings.append(message)
+
+
+def window_spans(frames: int, window: int, overlap: int) -> list[tuple[int, int]]:
+    """[start, stop) of overlapping windows covering ``frames``: each ``window`` long (the last may
+    be shorter), consecutive windows sharing ``overlap`` frames."""
+    if not 0 <= overlap < window:
+        raise ValueError(f"window overlap must be in [0, window), got overlap {overlap} for window {window}")
+    spans, start = [], 0
+    while True:
+        stop = min(start + window, frames)
+        spans.append((start, stop))
+        if stop == frames:
+            return spans
+        start = stop - overlap
+
+
+def _fit_in_windows(span: _SpanProblem, observations: Observations, body_shape: torch.Tensor, window: int,
+                    overlap: int) -> tuple[HumanParams, Cameras, _SpanFit, list[dict]]:
+    """A long capture with memory bounded by the window.
+
+    A first pass fits ``window`` frames spread evenly over the whole sequence, which gives the
+    rig and the body shape (one person, one rig, all of the motion seen). Then consecutive
+    windows of ``window`` frames sharing ``overlap`` are fitted with those kept fixed, and cross-
+    faded over each overlap (rotations by normalised quaternion interpolation).
+    """
+    frames = observations.shape[0]
+    spread = np.unique(np.linspace(0, frames - 1, window).round().astype(int))
+    calibration = span.fit(observations.select_frames(spread), body_shape)
+    pieces, summaries = [], []
+    for start, stop in window_spans(frames, window, overlap):
+        fitted = span.fit(observations.select_frames(np.arange(start, stop)), calibration.params.body_shape,
+                          cameras=calibration.cameras)
+        pieces.append((start, stop, fitted.params))
+        summaries.append({"frames": [start, stop],
+                          "energy": fitted.reports[-1].energy_after if fitted.reports else None})
+    return _crossfade(pieces, frames), calibration.cameras, calibration, summaries
+
+
+def _crossfade(pieces: list[tuple[int, int, HumanParams]], frames: int) -> HumanParams:
+    """One parameter sequence from overlapping windows: each overlap blends linearly from the
+    earlier window to the later one."""
+    merged = {name: value.clone() for name, value in pieces[0][2].tensors().items()}
+    for name, value in merged.items():
+        if PARAM_GROUP_BY_NAME[name].per_frame:
+            merged[name] = value.new_zeros((frames, *value.shape[1:]))
+    for index, (start, stop, params) in enumerate(pieces):
+        previous_stop = pieces[index - 1][1] if index > 0 else start
+        shared = previous_stop - start  # frames overlapping the previous window
+        weight = torch.ones(stop - start, dtype=params.transl.dtype)
+        if shared > 0:
+            weight[:shared] = torch.linspace(0.0, 1.0, shared + 2, dtype=weight.dtype)[1:-1]
+        for name, value in params.tensors().items():
+            group = PARAM_GROUP_BY_NAME[name]
+            if not group.per_frame:
+                continue
+            current = merged[name][start:stop]
+            if group.rotation:
+                merged[name][start:stop] = _blend_rotations(current, value, weight)
+            else:
+                w = weight.reshape(-1, *[1] * (value.dim() - 1))
+                merged[name][start:stop] = (1 - w) * current + w * value
+    return HumanParams(**merged)
+
+
+def _blend_rotations(a: torch.Tensor, b: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """(F, ..., 3) axis-angle rotations blended from ``a`` (weight 0) to ``b`` (weight 1) per frame,
+    by normalised linear interpolation of unit quaternions on the same hemisphere (exact at the
+    ends, close to slerp for the small differences between overlapping windows)."""
+    qa, qb = roma.rotvec_to_unitquat(a), roma.rotvec_to_unitquat(b)
+    qb = torch.where((qa * qb).sum(-1, keepdim=True) < 0, -qb, qb)
+    w = weight.reshape(-1, *[1] * (a.dim() - 1))
+    blended = torch.nn.functional.normalize((1 - w) * qa + w * qb, dim=-1)
+    return roma.unitquat_to_rotvec(blended)
+
+
+def _landmarks_in_chunks(model: HumanModel, params: HumanParams, landmark_sets: list[LandmarkSet],
+                         chunk: int) -> dict[str, torch.Tensor]:
+    """Model landmarks (F, L, 3) per set, evaluated ``chunk`` frames at a time (bounded memory)."""
+    frames = params.num_frames
+    parts: dict[str, list[torch.Tensor]] = {s.name: [] for s in landmark_sets}
+    with torch.no_grad():
+        for start in range(0, frames, chunk):
+            output = model(params.frames(slice(start, start + chunk)), landmark_sets=landmark_sets, vertices=False)
+            for name in parts:
+                parts[name].append(output.landmarks[name])
+    return {name: torch.cat(values) for name, values in parts.items()}
+
+
+def _quality_in_chunks(span: _SpanProblem, observations: Observations, cameras: Cameras, params: HumanParams,
+                       chunk: int) -> tuple[np.ndarray, np.ndarray]:
+    """``_quality`` of the final parameters and cameras, ``chunk`` frames at a time."""
+    errors, confidence = [], []
+    for start in range(0, observations.shape[0], chunk):
+        index = np.arange(start, min(start + chunk, observations.shape[0]))
+        part = observations.select_frames(index)
+        fit = SequenceFit(span.model, span.landmark_sets, part, cameras, params.frames(index), None,
+                          span.options.weights, reference_camera=span.reference)
+        e, c = _quality(fit, part, span.options.weights.robust_scale)
+        errors.append(e)
+        confidence.append(c)
+    return np.concatenate(errors), np.concatenate(confidence)
 
 
 def _self_calibrate(observations: Observations, cameras: Cameras, reference: int) -> tuple[Cameras, dict]:

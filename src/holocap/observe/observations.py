@@ -116,6 +116,14 @@ class Observations:
             world_pose=None if self.world_pose is None else self.world_pose[:, cameras],
             world_pose_labels=self.world_pose_labels)
 
+    def select_frames(self, frames) -> "Observations":
+        """The observations of the frames at the given indices (or slice), in that order."""
+        return Observations(
+            camera_names=list(self.camera_names), landmark_sets=self.landmark_sets, mean=self.mean[frames],
+            sigma=self.sigma[frames], visible=self.visible[frames], timestamps=self.timestamps[frames],
+            detector=self.detector, world_pose=None if self.world_pose is None else self.world_pose[frames],
+            world_pose_labels=self.world_pose_labels)
+
     def save(self, path: str | os.PathLike) -> None:
         """Write the versioned ``.npz`` file (docs/FORMAT.md), atomically."""
         write_npz_atomic(Path(path), {
