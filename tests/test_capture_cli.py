@@ -20,7 +20,8 @@ def test_capture_of_the_embedded_sample_writes_the_capture_folder(tmp_path, monk
     capture = Capture.load(out)
     assert capture.params.num_frames == 6 and capture.cameras.names == ["cam01", "cam02"]
     summary = json.loads((out / "summary.json").read_text())
-    assert set(summary["timings_s"]) >= {"observe", "initialise", "placement", "body", "cameras", "world", "total"}
+    stages = {"observe", "initialise", "calibrate", "placement", "body", "refine", "world", "total"}
+    assert set(summary["timings_s"]) >= stages  # two views: the self-calibrated rig is kept in stage 3
     assert (out / "observations.npz").exists() and (out / "cameras.json").exists()
     assert (out / "export" / "capture.glb").stat().st_size > 1_000_000  # the animated, skinned mesh
     # A re-run of the same command reuses the finished fit; other options fit again.

@@ -12,7 +12,7 @@ import logging
 import os
 import time
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +22,8 @@ import torch
 from holocap.camera import Cameras, default_intrinsics, load_cameras_json, refine_rig, save_cameras_json
 from holocap.fit.initialise import (body_poses_in_view, placement_from_view_poses, pose_from_3d_points,
                                     rig_from_view_poses)
-from holocap.fit.solver import FitWeights, Prior, SequenceFit, Stage, StageReport, default_stages
+from holocap.fit.solver import (BODY_VARIABLES, PLACEMENT_VARIABLES, FitWeights, Prior, SequenceFit, Stage,
+                               StageReport, default_stages)
 from holocap.fit.mirror import relabel_swapped_readings
 from holocap.fit.sync import apply_time_offsets, estimate_time_offsets
 from holocap.fit.world import apply_alignment, floor_alignment
@@ -343,12 +344,15 @@ class _SpanProblem:
     timings: dict
     warnings: list[str]
 
-    def fit(self, observations: Observations, body_shape: torch.Tensor, cameras: Cameras | None = None) -> _SpanFit:
+    def fit(self, observations: Observations, body_shape: torch.Tensor, cameras: Cameras | None = None,
+            frame_gap: float = 1.0) -> _SpanFit:
         """Initialise and fit one span of frames.
 
         Without ``cameras``, the rig is initialised (PnP, rotation averaging, self-calibration) and
         refined with the body, and the body shape is fitted (unless the height fixes it). With
-        ``cameras`` (a window of a long capture), they and ``body_shape`` stay fixed.
+        ``cameras`` (a window of a long capture), they and ``body_shape`` stay fixed. ``frame_gap``:
+        the mean number of video frames between consecutive frames of the span; the temporal
+        weight is divided by its square, since motion between frames k apart is about k times larger.
         """
         options, reference, K = self.options, self.reference, self.K
         frames, count, _ = observations.shape
@@ -391,12 +395,17 @@ class _SpanProblem:
             cameras, calibration = _self_calibrate(observations, cameras, reference)
             self._time("calibrate", stage_start)
 
+        # A rig settled by the bundle adjustment of the detections is kept: refining it again through
+        # the body model (stage 3) pulls it towards the embedding's errors — on the Pose2Sim demo
+        # it took the largest rotation error from 0.9° to 2.4° (docs/BENCHMARKS.md).
+        rig_settled = fixed or (calibration is not None and "skipped" not in calibration)
+        weights = replace(options.weights, temporal=options.weights.temporal / frame_gap ** 2)
         fit = SequenceFit(self.model, self.landmark_sets, observations, cameras, initial, self.priors,
-                          options.weights, reference_camera=reference)
+                          weights, reference_camera=reference)
         reports: list[StageReport] = []
         for stage in default_stages(count, options.iterations) if options.optimise else []:
-            if fixed and stage.name == "cameras":
-                continue
+            if rig_settled and stage.name == "cameras":
+                stage = Stage("refine", PLACEMENT_VARIABLES + BODY_VARIABLES, stage.iterations)
             if options.height is not None or fixed:
                 stage = _without(stage, "body_shape")
             if options.intrinsics is not None:
@@ -406,7 +415,7 @@ class _SpanProblem:
             self.timings[stage.name] = self.timings.get(stage.name, 0.0) + reports[-1].seconds
         params = fit.params().map(lambda value: value.detach())
         params = params.replace(expression=params.expression.clamp(0.0, 1.0))
-        return _SpanFit(params, cameras if fixed else fit.cameras(), reports, calibration)
+        return _SpanFit(params, cameras if rig_settled else fit.cameras(), reports, calibration)
 
     def _tell(self, stage: str) -> None:
         _tell(self.progress, stage)
@@ -444,7 +453,8 @@ def _fit_in_windows(span: _SpanProblem, observations: Observations, body_shape: 
     """
     frames = observations.shape[0]
     spread = np.unique(np.linspace(0, frames - 1, window).round().astype(int))
-    calibration = span.fit(observations.select_frames(spread), body_shape)
+    calibration = span.fit(observations.select_frames(spread), body_shape,
+                           frame_gap=(frames - 1) / (len(spread) - 1))
     pieces, summaries = [], []
     for start, stop in window_spans(frames, window, overlap):
         fitted = span.fit(observations.select_frames(np.arange(start, stop)), calibration.params.body_shape,
