@@ -67,3 +67,12 @@ def test_selecting_cameras_keeps_their_data_in_order():
     assert chosen.camera_names == ["cam2", "cam0"]
     np.testing.assert_array_equal(chosen.mean[:, 0], observations.mean[:, 2])
     np.testing.assert_array_equal(chosen.timestamps[:, 1], observations.timestamps[:, 0])
+
+
+def test_selecting_frames_keeps_their_data_in_order():
+    observations = make_observations(cameras=2)
+    chosen = observations.select_frames([2, 0])
+    assert chosen.shape == (2, 2, observations.shape[2])
+    np.testing.assert_array_equal(chosen.mean[0], observations.mean[2])
+    np.testing.assert_array_equal(chosen.visible[1], observations.visible[0])
+    np.testing.assert_array_equal(chosen.timestamps[:, 0], observations.timestamps[[2, 0], 0])
