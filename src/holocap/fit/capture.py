@@ -535,7 +535,8 @@ def _self_calibrate(observations: Observations, cameras: Cameras, reference: int
 
     Focal lengths stay as they are (the field-of-view prior or known intrinsics): refining them too
     from MediaPipe's detections made captures worse (docs/BENCHMARKS.md, "Self-calibration"): the
-    detections' own optimum puts some focal lengths tens of percent off.
+    detections' own optimum puts them 7–13% off on the Pose2Sim demo even from the true calibration
+    (benchmarks/calibration_bound.py).
     """
     frames, count, landmarks = observations.shape
 
