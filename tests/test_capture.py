@@ -149,3 +149,28 @@ def test_a_long_capture_in_windows_matches_the_truth_and_joins_smoothly(model, g
     with pytest.raises(CaptureError, match="window overlap must be in"):
         fit_observations(model, observations, cameras.image_size.numpy(), landmark_sets=sets,
                          options=CaptureOptions(window=4, overlap=4))
+
+
+def test_time_offsets_are_applied_only_where_the_geometry_agrees(model, generator, monkeypatch):
+    import holocap.fit.capture as capture_module
+
+    observations, cameras, _, sets = synthetic_capture_problem(model, generator, frames=12)
+    fps, sizes = 30.0, cameras.image_size.numpy()
+    # cam1 started 2 frames late: its frame g shows what the others show at g - 2.
+    late = observations.mean.copy()
+    late[2:, 1], late[:2, 1] = observations.mean[:-2, 1], np.nan
+    seen = observations.visible.copy()
+    seen[2:, 1], seen[:2, 1] = observations.visible[:-2, 1], False
+    lagging = Observations(observations.camera_names, observations.landmark_sets, late, observations.sigma, seen,
+                           observations.timestamps, world_pose=observations.world_pose,
+                           world_pose_labels=observations.world_pose_labels)
+    options = CaptureOptions(iterations=5, fps=fps)
+    true_offsets = np.array([0.0, -2.0 / fps, 0.0])
+    monkeypatch.setattr(capture_module, "estimate_time_offsets", lambda *args, **kwargs: (true_offsets, np.ones(3)))
+    capture = fit_observations(model, lagging, sizes, landmark_sets=sets, options=options)
+    assert capture.summary["time_offsets_s"]["cam1"] == pytest.approx(-2.0 / fps)
+    np.testing.assert_allclose(capture.cameras.time_offset.numpy(), true_offsets, atol=1e-6)
+    # The same offset claimed for the synchronised cameras is refused, with a warning.
+    with pytest.warns(UserWarning, match="disagree with the cameras' geometry"):
+        capture = fit_observations(model, observations, sizes, landmark_sets=sets, options=options)
+    assert set(capture.summary["time_offsets_s"].values()) == {0.0}

@@ -41,6 +41,7 @@ class RigRefinement:
     cost_before, cost_after: ½ Σ ρ(r²) of the σ-normalised residuals (ρ: Cauchy) plus ½ Σ of the
         squared focal-prior residuals.
     points: how many point tracks were used.
+    detections: how many detections those tracks hold (to compare costs of different track sets).
     evaluations: cost evaluations of the solver.
     """
 
@@ -48,6 +49,7 @@ class RigRefinement:
     cost_before: float
     cost_after: float
     points: int
+    detections: int
     evaluations: int
 
 
@@ -129,7 +131,7 @@ def refine_rig(cameras: Cameras, pixels: np.ndarray, visible: np.ndarray, sigma:
                       R=torch.as_tensor(R, dtype=dtype), t=torch.as_tensor(t, dtype=dtype),
                       image_size=cameras.image_size, time_offset=cameras.time_offset)
     return RigRefinement(refined, float(0.5 * (residuals(x0) ** 2).sum()), float(solution.cost), len(tracks),
-                         int(solution.nfev))
+                         int(visible.sum()), int(solution.nfev))
 
 
 def _mean_baseline(centres: np.ndarray, reference: int) -> float:

@@ -41,6 +41,9 @@ FILE_VERSION = 1
 # A camera that sees fewer visible landmarks than this over the whole sequence is dropped.
 MIN_LANDMARKS_PER_CAMERA = 50
 SOLE_POINTS_PER_FOOT = 6
+# Tracks of each of the two bundle adjustments that check estimated time offsets (a third of the
+# self-calibration's: the check compares costs, it does not keep the rig).
+OFFSET_CHECK_TRACKS = 1000
 
 
 class CaptureError(RuntimeError):
@@ -265,23 +268,32 @@ def fit_observations(model: HumanModel, observations: Observations, image_sizes:
         warnings.warn(message)
         warnings_list.append(message)
 
-    time_offsets = np.zeros(count)
+    time_offsets, offset_check = np.zeros(count), None
     if options.estimate_time_offsets and count > 1:
         fps = options.fps or _fps(observations)
         body_set = observations.landmark_sets[0][0]
-        time_offsets, _ = estimate_time_offsets(observations, body_set, fps, reference=reference)
-        if np.any(time_offsets != 0.0):
-            observations = apply_time_offsets(observations, time_offsets, fps)
+        estimated, _ = estimate_time_offsets(observations, body_set, fps, reference=reference)
+        whole_frames = np.round(estimated * fps)
+        if np.any(whole_frames != 0):  # large enough to be checked against the geometry (_SpanProblem.fit)
+            offset_check = _OffsetCheck(estimated, apply_time_offsets(observations, whole_frames / fps, fps),
+                                        apply_time_offsets(observations, estimated, fps))
+        elif np.any(estimated != 0.0):
+            observations, time_offsets = apply_time_offsets(observations, estimated, fps), estimated
     body_shape = (shape_for_height(model, options.height) if options.height is not None
                   else model.neutral_params(1).body_shape)
-    span = _SpanProblem(model, landmark_sets, priors, options, K, reference, image_sizes, time_offsets, progress,
+    span = _SpanProblem(model, landmark_sets, priors, options, K, reference, image_sizes, progress,
                         timings, warnings_list)
     window = options.window
     if window is None or frames <= window:
-        fitted = span.fit(observations, body_shape)
+        fitted = span.fit(observations, body_shape, offset_check=offset_check)
         params, cameras, windows = fitted.params, fitted.cameras, []
     else:
-        params, cameras, fitted, windows = _fit_in_windows(span, observations, body_shape, window, options.overlap)
+        params, cameras, fitted, windows = _fit_in_windows(span, observations, body_shape, window, options.overlap,
+                                                           offset_check)
+    if fitted.offsets_accepted:
+        observations, time_offsets = offset_check.applied, offset_check.offsets
+    cameras = Cameras(names=list(cameras.names), K=cameras.K, dist=cameras.dist, R=cameras.R, t=cameras.t,
+                      image_size=cameras.image_size, time_offset=torch.as_tensor(time_offsets, dtype=cameras.dtype))
 
     _tell(progress, "world")
     stage_start = time.perf_counter()
@@ -320,12 +332,31 @@ def fit_observations(model: HumanModel, observations: Observations, image_sizes:
 
 @dataclass
 class _SpanFit:
-    """One fitted span of frames: parameters (detached), cameras, stage reports, self-calibration."""
+    """One fitted span of frames: parameters (detached), cameras, stage reports, self-calibration,
+    and whether the time offsets under check were accepted (then the span was fitted with them)."""
 
     params: HumanParams
     cameras: Cameras
     reports: list[StageReport]
     calibration: dict | None
+    offsets_accepted: bool = False
+
+
+@dataclass
+class _OffsetCheck:
+    """Time offsets estimated from motion, to be checked against the rig's geometry before use.
+
+    offsets: (C,) seconds; rounded: the observations shifted by the offsets rounded to whole
+    frames (no interpolation, whose smoothing would lower the residuals by itself); applied: the
+    observations with the offsets applied as estimated.
+    """
+
+    offsets: np.ndarray
+    rounded: Observations
+    applied: Observations
+
+    def select_frames(self, index) -> "_OffsetCheck":
+        return _OffsetCheck(self.offsets, self.rounded.select_frames(index), self.applied.select_frames(index))
 
 
 @dataclass
@@ -339,13 +370,12 @@ class _SpanProblem:
     K: torch.Tensor
     reference: int
     image_sizes: np.ndarray
-    time_offsets: np.ndarray
     progress: object
     timings: dict
     warnings: list[str]
 
     def fit(self, observations: Observations, body_shape: torch.Tensor, cameras: Cameras | None = None,
-            frame_gap: float = 1.0) -> _SpanFit:
+            frame_gap: float = 1.0, offset_check: _OffsetCheck | None = None) -> _SpanFit:
         """Initialise and fit one span of frames.
 
         Without ``cameras``, the rig is initialised (PnP, rotation averaging, self-calibration) and
@@ -353,6 +383,8 @@ class _SpanProblem:
         ``cameras`` (a window of a long capture), they and ``body_shape`` stay fixed. ``frame_gap``:
         the mean number of video frames between consecutive frames of the span; the temporal
         weight is divided by its square, since motion between frames k apart is about k times larger.
+        ``offset_check``: time offsets to accept only if the initial rig's bundle adjustment explains
+        the detections shifted by them better than unshifted ones (``observations``).
         """
         options, reference, K = self.options, self.reference, self.K
         frames, count, _ = observations.shape
@@ -381,14 +413,20 @@ class _SpanProblem:
                     self._warn(f"camera '{names[camera]}' shares no frame with the reference view: its pose is a guess")
             cameras = Cameras(names=list(names), K=K, dist=torch.zeros(count, 4, dtype=torch.float64),
                               R=torch.as_tensor(R), t=torch.as_tensor(t),
-                              image_size=torch.as_tensor(self.image_sizes),
-                              time_offset=torch.as_tensor(self.time_offsets))
+                              image_size=torch.as_tensor(self.image_sizes))
             fixed = False
         else:
             fixed = True
         global_orient, transl = placement_from_view_poses(views[reference])
         initial = initial.replace(global_orient=global_orient, transl=transl)
         self._time("initialise", stage_start)
+        offsets_accepted = False
+        if offset_check is not None and not fixed:
+            self._tell("check time offsets")
+            stage_start = time.perf_counter()
+            offsets_accepted = self._offsets_agree(observations, offset_check, cameras)
+            observations = offset_check.applied if offsets_accepted else observations
+            self._time("check time offsets", stage_start)
         if not fixed and options.self_calibrate and count > 1:
             self._tell("calibrate")
             stage_start = time.perf_counter()
@@ -415,7 +453,28 @@ class _SpanProblem:
             self.timings[stage.name] = self.timings.get(stage.name, 0.0) + reports[-1].seconds
         params = fit.params().map(lambda value: value.detach())
         params = params.replace(expression=params.expression.clamp(0.0, 1.0))
-        return _SpanFit(params, cameras if rig_settled else fit.cameras(), reports, calibration)
+        return _SpanFit(params, cameras if rig_settled else fit.cameras(), reports, calibration, offsets_accepted)
+
+    def _offsets_agree(self, observations: Observations, check: _OffsetCheck, cameras: Cameras) -> bool:
+        """Whether the rig fits the detections better shifted by the offsets (in whole frames) than not.
+
+        Motion cross-correlation finds an offset on any rig, synchronised or not (+39 ms on the
+        synchronised Pose2Sim demo); a wrong one misaligns every moving landmark across views, so
+        the bundle adjustment's cost per detection, unshifted vs shifted, decides.
+        """
+        costs = []
+        for candidate in (observations, check.rounded):
+            _, report = _self_calibrate(candidate, cameras, self.reference, max_points=OFFSET_CHECK_TRACKS)
+            costs.append(report["cost_after"] / report["detections"] if "detections" in report else np.inf)
+        names = observations.camera_names
+        offsets = ", ".join(f"{name} {1000 * offset:+.0f} ms" for name, offset in zip(names, check.offsets) if offset)
+        if costs[1] < costs[0]:
+            logger.info("time offsets %s confirmed by the geometry (cost per detection %.3f vs %.3f unshifted)",
+                        offsets, costs[1], costs[0])
+            return True
+        self._warn(f"time offsets estimated from motion ({offsets}) disagree with the cameras' geometry "
+                   f"(cost per detection {costs[1]:.3f} shifted vs {costs[0]:.3f} unshifted): not applied")
+        return False
 
     def _tell(self, stage: str) -> None:
         _tell(self.progress, stage)
@@ -443,7 +502,8 @@ def window_spans(frames: int, window: int, overlap: int) -> list[tuple[int, int]
 
 
 def _fit_in_windows(span: _SpanProblem, observations: Observations, body_shape: torch.Tensor, window: int,
-                    overlap: int) -> tuple[HumanParams, Cameras, _SpanFit, list[dict]]:
+                    overlap: int, offset_check: _OffsetCheck | None
+                    ) -> tuple[HumanParams, Cameras, _SpanFit, list[dict]]:
     """A long capture with memory bounded by the window.
 
     A first pass fits ``window`` frames spread evenly over the whole sequence, which gives the
@@ -454,7 +514,10 @@ def _fit_in_windows(span: _SpanProblem, observations: Observations, body_shape: 
     frames = observations.shape[0]
     spread = np.unique(np.linspace(0, frames - 1, window).round().astype(int))
     calibration = span.fit(observations.select_frames(spread), body_shape,
-                           frame_gap=(frames - 1) / (len(spread) - 1))
+                           frame_gap=(frames - 1) / (len(spread) - 1),
+                           offset_check=None if offset_check is None else offset_check.select_frames(spread))
+    if calibration.offsets_accepted:
+        observations = offset_check.applied
     pieces, summaries = [], []
     for start, stop in window_spans(frames, window, overlap):
         fitted = span.fit(observations.select_frames(np.arange(start, stop)), calibration.params.body_shape,
@@ -530,7 +593,8 @@ def _quality_in_chunks(span: _SpanProblem, observations: Observations, cameras: 
     return np.concatenate(errors), np.concatenate(confidence)
 
 
-def _self_calibrate(observations: Observations, cameras: Cameras, reference: int) -> tuple[Cameras, dict]:
+def _self_calibrate(observations: Observations, cameras: Cameras, reference: int,
+                    max_points: int = 3000) -> tuple[Cameras, dict]:
     """The rig's extrinsics refined by bundle adjustment of every landmark seen in two or more views at once.
 
     Focal lengths stay as they are (the field-of-view prior or known intrinsics): refining them too
@@ -545,12 +609,14 @@ def _self_calibrate(observations: Observations, cameras: Cameras, reference: int
 
     try:
         result = refine_rig(cameras, tracks(observations.mean), tracks(observations.visible),
-                            tracks(observations.sigma), reference=reference, refine_focal=False)
+                            tracks(observations.sigma), reference=reference, refine_focal=False,
+                            max_points=max_points)
     except ValueError as error:  # too few landmarks seen twice: keep the PnP rig
         logger.warning("self-calibration skipped: %s", error)
         return cameras, {"skipped": str(error)}
     return result.cameras, {"cost_before": result.cost_before, "cost_after": result.cost_after,
-                            "points": result.points, "evaluations": result.evaluations}
+                            "points": result.points, "detections": result.detections,
+                            "evaluations": result.evaluations}
 
 
 def _tell(progress, stage: str) -> None:
