@@ -44,6 +44,8 @@ SOLE_POINTS_PER_FOOT = 6
 # Tracks of each of the two bundle adjustments that check estimated time offsets (a third of the
 # self-calibration's: the check compares costs, it does not keep the rig).
 OFFSET_CHECK_TRACKS = 1000
+# The initialisation's inverse kinematics runs on every IK_FRAME_STEP-th frame (the rest interpolated).
+IK_FRAME_STEP = 2
 
 
 class CaptureError(RuntimeError):
@@ -212,8 +214,41 @@ def _initial_params(model, observations, landmark_sets, reference, options, body
         return initial
     world_set, targets, weights = _world_pose_targets(observations, landmark_sets, reference)
     pose_prior = {"pose": priors["pose"]} if "pose" in priors else None
-    fitted = pose_from_3d_points(model, world_set, targets, weights, initial, pose_prior, options.iterations)
+    # IK on every other frame, the rest interpolated: it halves the initialisation's cost (a third of
+    # the demo's capture time) while the fit stages still refine every frame.
+    keys = np.unique(np.r_[np.arange(0, frames, IK_FRAME_STEP), frames - 1])
+    fitted = pose_from_3d_points(model, world_set, targets[keys], weights[keys], initial.frames(keys), pose_prior,
+                                 options.iterations)
+    fitted = _interpolate_frames(fitted, keys, frames)
     return fitted.replace(body_shape=body_shape) if options.height is not None else fitted
+
+
+def _interpolate_frames(params: HumanParams, keys: np.ndarray, frames: int) -> HumanParams:
+    """Parameters at every frame from those at the sorted frames ``keys`` (between the two nearest keys)."""
+    if len(keys) > 1:
+        after = np.clip(np.searchsorted(keys, np.arange(frames)), 1, len(keys) - 1)
+    else:
+        after = np.zeros(frames, dtype=int)
+    before = np.maximum(after - 1, 0)
+    span = np.maximum(keys[after] - keys[before], 1)
+    weight = torch.as_tensor(np.clip((np.arange(frames) - keys[before]) / span, 0.0, 1.0))
+    return _blend_params(params.frames(before), params.frames(after), weight)
+
+
+def _blend_params(a: HumanParams, b: HumanParams, weight: torch.Tensor) -> HumanParams:
+    """Per frame, ``a`` (weight 0) to ``b`` (weight 1), (F,) weights: linear for translations and
+    expressions, normalised quaternion interpolation for rotations; shape parameters from ``b``."""
+    values = {}
+    for name, second in b.tensors().items():
+        group, first = PARAM_GROUP_BY_NAME[name], getattr(a, name)
+        if not group.per_frame:
+            values[name] = second
+        elif group.rotation:
+            values[name] = _blend_rotations(first, second, weight.to(second.dtype))
+        else:
+            w = weight.to(second.dtype).reshape(-1, *[1] * (second.dim() - 1))
+            values[name] = (1 - w) * first + w * second
+    return HumanParams(**values)
 
 
 def fit_observations(model: HumanModel, observations: Observations, image_sizes: np.ndarray,
@@ -531,27 +566,19 @@ def _fit_in_windows(span: _SpanProblem, observations: Observations, body_shape: 
 def _crossfade(pieces: list[tuple[int, int, HumanParams]], frames: int) -> HumanParams:
     """One parameter sequence from overlapping windows: each overlap blends linearly from the
     earlier window to the later one."""
-    merged = {name: value.clone() for name, value in pieces[0][2].tensors().items()}
-    for name, value in merged.items():
-        if PARAM_GROUP_BY_NAME[name].per_frame:
-            merged[name] = value.new_zeros((frames, *value.shape[1:]))
+    merged = pieces[0][2].frames(np.zeros(frames, dtype=int))  # every frame overwritten below
     for index, (start, stop, params) in enumerate(pieces):
         previous_stop = pieces[index - 1][1] if index > 0 else start
         shared = previous_stop - start  # frames overlapping the previous window
         weight = torch.ones(stop - start, dtype=params.transl.dtype)
         if shared > 0:
             weight[:shared] = torch.linspace(0.0, 1.0, shared + 2, dtype=weight.dtype)[1:-1]
-        for name, value in params.tensors().items():
-            group = PARAM_GROUP_BY_NAME[name]
-            if not group.per_frame:
-                continue
-            current = merged[name][start:stop]
-            if group.rotation:
-                merged[name][start:stop] = _blend_rotations(current, value, weight)
-            else:
-                w = weight.reshape(-1, *[1] * (value.dim() - 1))
-                merged[name][start:stop] = (1 - w) * current + w * value
-    return HumanParams(**merged)
+        blended = _blend_params(merged.frames(slice(start, stop)), params, weight)
+        merged = HumanParams(**{
+            name: torch.cat([value[:start], getattr(blended, name), value[stop:]])
+            if PARAM_GROUP_BY_NAME[name].per_frame else getattr(blended, name)
+            for name, value in merged.tensors().items()})
+    return merged
 
 
 def _blend_rotations(a: torch.Tensor, b: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
