@@ -413,8 +413,9 @@ class _SpanProblem:
             frame_gap: float = 1.0, offset_check: _OffsetCheck | None = None) -> _SpanFit:
         """Initialise and fit one span of frames.
 
-        Without ``cameras``, the rig is initialised (PnP, rotation averaging, self-calibration) and
-        refined with the body, and the body shape is fitted (unless the height fixes it). With
+        Without ``cameras``, the rig is initialised (PnP, rotation averaging) and self-calibrated,
+        then kept (or, without self-calibration, refined with the body in stage 3), and the body
+        shape is fitted (unless the height fixes it). With
         ``cameras`` (a window of a long capture), they and ``body_shape`` stay fixed. ``frame_gap``:
         the mean number of video frames between consecutive frames of the span; the temporal
         weight is divided by its square, since motion between frames k apart is about k times larger.
@@ -470,7 +471,7 @@ class _SpanProblem:
 
         # A rig settled by the bundle adjustment of the detections is kept: refining it again through
         # the body model (stage 3) pulls it towards the embedding's errors — on the Pose2Sim demo
-        # it took the largest rotation error from 0.9° to 2.4° (docs/BENCHMARKS.md).
+        # it took the largest rotation error from 1.5° to 2.4° (docs/BENCHMARKS.md).
         rig_settled = fixed or (calibration is not None and "skipped" not in calibration)
         weights = replace(options.weights, temporal=options.weights.temporal / frame_gap ** 2)
         fit = SequenceFit(self.model, self.landmark_sets, observations, cameras, initial, self.priors,
