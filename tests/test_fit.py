@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from holocap.camera import Cameras, default_intrinsics
-from holocap.fit.energies import landmark_energy, temporal_energy
+from holocap.fit.energies import landmark_energy, landmark_spread, temporal_energy
 from holocap.fit.solver import FitWeights, SequenceFit, Stage, default_stages
 from holocap.model import LandmarkSet
 from holocap.model.body_joints import body_joint_set
@@ -149,3 +149,13 @@ def test_mismatched_inputs_are_refused(model, generator):
                       image_size=cameras.image_size)
     with pytest.raises(ValueError, match="do not match"):
         SequenceFit(model, [body_joint_set()], observations, renamed, truth)
+
+
+def test_the_size_relative_temporal_energy_cannot_be_lowered_by_shrinking_the_body():
+    points = torch.randn(5, 30, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    reference = landmark_spread(points)
+    shrunk = 0.4 * points  # the same motion, by a body 0.4 times the size
+    assert temporal_energy(shrunk) == pytest.approx(0.16 * temporal_energy(points).item())  # plain: it falls
+    assert temporal_energy(shrunk, reference) == pytest.approx(temporal_energy(points, reference).item())
+    assert temporal_energy(points, reference) == pytest.approx(temporal_energy(points).item())  # at the start
+    assert temporal_energy(points[:1], reference) == 0

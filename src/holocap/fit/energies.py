@@ -45,11 +45,20 @@ def landmark_energy(points: torch.Tensor, K: torch.Tensor, R: torch.Tensor, t: t
     return 0.5 * squared.sum()
 
 
-def temporal_energy(points: torch.Tensor) -> torch.Tensor:
+def landmark_spread(points: torch.Tensor) -> torch.Tensor:
+    """() mean squared distance (m²) of (F, L, 3) points to each frame's centroid: the body's size²."""
+    return ((points - points.mean(dim=1, keepdim=True)) ** 2).sum(-1).mean()
+
+
+def temporal_energy(points: torch.Tensor, reference_spread: torch.Tensor | float | None = None) -> torch.Tensor:
     """E_temp = Σ_f ‖p_f − p_{f−1}‖²: frame-to-frame motion of 3D points, against jitter.
 
     The paper penalises the motion of projected points; holocap uses the 3D landmarks, which
-    does the same job without counting each motion once per camera.
+    does the same job without counting each motion once per camera. With ``reference_spread``
+    (the body's ``landmark_spread`` at the start), the motion is measured relative to the body's
+    size — × reference_spread / current spread — so that shrinking the body cannot lower the
+    energy: with a Cauchy-saturated landmark term it otherwise did (synthetic sequences shrank
+    from 1.6 to 0.6 m, docs/BENCHMARKS.md).
 
     Args:
         points: (F, L, 3).
@@ -58,7 +67,10 @@ def temporal_energy(points: torch.Tensor) -> torch.Tensor:
     """
     if points.shape[0] < 2:
         return points.new_zeros(())
-    return ((points[1:] - points[:-1]) ** 2).sum()
+    motion = ((points[1:] - points[:-1]) ** 2).sum()
+    if reference_spread is None:
+        return motion
+    return motion * reference_spread / landmark_spread(points).clamp(min=1e-6)
 
 
 def camera_drift_energy(centers: torch.Tensor, initial_centers: torch.Tensor) -> torch.Tensor:

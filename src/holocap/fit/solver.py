@@ -26,7 +26,7 @@ import roma
 import torch
 
 from holocap.camera import Cameras
-from holocap.fit.energies import camera_drift_energy, landmark_energy, temporal_energy
+from holocap.fit.energies import camera_drift_energy, landmark_energy, landmark_spread, temporal_energy
 from holocap.model import HumanModel, HumanParams, LandmarkSet
 from holocap.model.human_model import NUM_PHENOTYPES
 from holocap.observe import Observations
@@ -191,6 +191,8 @@ class SequenceFit(ParamsOptimizer):
             "camera_translation": torch.zeros(count, 3, dtype=dtype),
             "camera_log_focal": torch.zeros(count, dtype=dtype),
         })
+        with torch.no_grad():
+            self.initial_spread = landmark_spread(self.landmarks(self.params()))
 
     def camera_tensors(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Current K (C, 3, 3), R (C, 3, 3), t (C, 3)."""
@@ -221,7 +223,7 @@ class SequenceFit(ParamsOptimizer):
         terms = {
             "landmarks": landmark_energy(points, K, R, t, self.base_cameras.dist, self.mean, self.sigma, self.visible,
                                          self.weights.robust_scale),
-            "temporal": self.weights.temporal * temporal_energy(points),
+            "temporal": self.weights.temporal * temporal_energy(points, self.initial_spread),
             "camera_drift": self.weights.camera_drift * camera_drift_energy(-(R.transpose(1, 2) @ t[..., None])[..., 0],
                                                                               self.initial_centers),
         }
