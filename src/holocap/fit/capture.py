@@ -160,7 +160,8 @@ def sole_landmark_set(model: HumanModel) -> LandmarkSet:
                        model.num_vertices)
 
 
-def _height(model: HumanModel, body_shape: torch.Tensor) -> float:
+def body_height(model: HumanModel, body_shape: torch.Tensor) -> float:
+    """Height (m) of the body with ``body_shape`` in the neutral pose (top of the head to the soles)."""
     params = model.neutral_params(1).replace(body_shape=body_shape)
     with torch.no_grad():
         vertices = model(params).vertices[0]
@@ -174,7 +175,7 @@ def shape_for_height(model: HumanModel, height: float) -> torch.Tensor:
     low, high = 0.0, 1.0
     for _ in range(20):  # bisection: the height phenotype grows the body monotonically
         body_shape[index] = 0.5 * (low + high)
-        if _height(model, body_shape) < height:
+        if body_height(model, body_shape) < height:
             low = float(body_shape[index])
         else:
             high = float(body_shape[index])
@@ -214,8 +215,8 @@ def _initial_params(model, observations, landmark_sets, reference, options, body
         return initial
     world_set, targets, weights = _world_pose_targets(observations, landmark_sets, reference)
     pose_prior = {"pose": priors["pose"]} if "pose" in priors else None
-    # IK on every other frame, the rest interpolated: it halves the initialisation's cost (a third of
-    # the demo's capture time) while the fit stages still refine every frame.
+    # IK on every other frame, the rest interpolated: it halves the IK's cost (the demo's initialise
+    # stage: 20 → 16 s, docs/BENCHMARKS.md) while the fit stages still refine every frame.
     keys = np.unique(np.r_[np.arange(0, frames, IK_FRAME_STEP), frames - 1])
     fitted = pose_from_3d_points(model, world_set, targets[keys], weights[keys], initial.frames(keys), pose_prior,
                                  options.iterations)
@@ -351,7 +352,7 @@ def fit_observations(model: HumanModel, observations: Observations, image_sizes:
                                   else None for c, name in enumerate(names)},
         "time_offsets_s": {name: float(offset) for name, offset in zip(names, time_offsets)},
         "world": {"up_from": alignment.source, "floor_contacts": alignment.contacts},
-        "height_m": _height(model, params.body_shape),
+        "height_m": body_height(model, params.body_shape),
         "unreliable_frames": [int(f) for f in np.flatnonzero(confidence < 0.5)],
         "relabelled_frames": {names[c]: [int(f) for f in np.flatnonzero(swapped[:, c])] for c in range(count)
                               if swapped[:, c].any()},
@@ -567,19 +568,22 @@ def _fit_in_windows(span: _SpanProblem, observations: Observations, body_shape: 
 def _crossfade(pieces: list[tuple[int, int, HumanParams]], frames: int) -> HumanParams:
     """One parameter sequence from overlapping windows: each overlap blends linearly from the
     earlier window to the later one."""
-    merged = pieces[0][2].frames(np.zeros(frames, dtype=int))  # every frame overwritten below
+    first = pieces[0][2]
+    merged = {name: value.new_zeros((frames, *value.shape[1:])) if PARAM_GROUP_BY_NAME[name].per_frame else value
+              for name, value in first.tensors().items()}
     for index, (start, stop, params) in enumerate(pieces):
         previous_stop = pieces[index - 1][1] if index > 0 else start
         shared = previous_stop - start  # frames overlapping the previous window
         weight = torch.ones(stop - start, dtype=params.transl.dtype)
         if shared > 0:
             weight[:shared] = torch.linspace(0.0, 1.0, shared + 2, dtype=weight.dtype)[1:-1]
-        blended = _blend_params(merged.frames(slice(start, stop)), params, weight)
-        merged = HumanParams(**{
-            name: torch.cat([value[:start], getattr(blended, name), value[stop:]])
-            if PARAM_GROUP_BY_NAME[name].per_frame else getattr(blended, name)
-            for name, value in merged.tensors().items()})
-    return merged
+        current = HumanParams(**merged).frames(slice(start, stop))
+        for name, value in _blend_params(current, params, weight).tensors().items():
+            if PARAM_GROUP_BY_NAME[name].per_frame:
+                merged[name][start:stop] = value  # in place: each window costs its own frames only
+            else:
+                merged[name] = value
+    return HumanParams(**merged)
 
 
 def _blend_rotations(a: torch.Tensor, b: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
