@@ -17,7 +17,8 @@ truth, in mm:
   the reference camera's frame; PA-MPVPE of the whole mesh and of body, hands and face (the head),
   each region aligned on its own;
 * with several views, the largest error of the cameras' rotations relative to the reference camera;
-  with any, the largest focal-length error (%).
+  with any, the largest focal-length error (%) and the fitted height's error (%) against the
+  rendered person's (the model's height for the true body shape).
 
 ``--ablations`` adds, with all views and with one view, the paper's ablations (no DNN init, no
 optimisation, uniform σ, no pose prior, no temporal term), holocap's own (no left/right
@@ -42,8 +43,8 @@ REPO = Path(__file__).resolve().parents[1]
 os.environ.setdefault("HOLOCAP_CACHE_DIR", str(REPO / ".cache"))
 
 from holocap.camera import load_cameras_json, umeyama  # noqa: E402
-from holocap.fit.capture import CaptureOptions, default_priors, fit_observations  # noqa: E402
-from holocap.model import HumanModel  # noqa: E402
+from holocap.fit.capture import CaptureOptions, body_height, default_priors, fit_observations  # noqa: E402
+from holocap.model import HumanModel, HumanParams  # noqa: E402
 from holocap.model.body_joints import body_joint_set  # noqa: E402
 from holocap.observe import observe  # noqa: E402
 
@@ -137,7 +138,8 @@ def variants(observations, cameras, chosen: list[int], iterations: int, priors: 
     yield "no DNN init", observations, replace(full, initialise_from_detector=False), priors
     yield "no optimisation", observations, replace(full, optimise=False), priors
     yield "no left/right relabelling", observations, replace(full, relabel_swaps=False), priors
-    yield "no self-calibration", observations, replace(full, self_calibrate=False), priors
+    if len(chosen) > 1:  # one view has no rig to calibrate
+        yield "no self-calibration", observations, replace(full, self_calibrate=False), priors
     uniform = np.where(observations.visible, np.nanmedian(observations.sigma[observations.visible]), observations.sigma)
     yield "uniform sigma", replace(observations, sigma=uniform.astype(observations.sigma.dtype)), full, priors
     yield "no pose prior", observations, full, {k: v for k, v in priors.items() if k != "pose"}
@@ -171,6 +173,7 @@ def main() -> None:
                 continue
             truth = np.stack([np.load(frame)["body_joints"] for frame in frames]).astype(np.float64)
             true_vertices = np.stack([np.load(frame)["vertices"] for frame in frames]).astype(np.float64)
+            true_height = body_height(model, HumanParams.load(scene / "params.npz").body_shape)
             observations, _ = observe(view_folders(scene, names, Path(scratch)), progress=False)
             counts = range(len(names), 0, -1) if arguments.views is None else map(int, arguments.views.split(","))
             for count in counts:
@@ -201,6 +204,7 @@ def main() -> None:
                     result.update(vertex_errors(output.vertices.double().numpy(), true_vertices[:n], parts))
                     if len(capture.cameras) >= 2:
                         result["rig_rotation_max_deg"] = rig_rotation_error(capture.cameras, cameras, reference)
+                    result["height_error_percent"] = (capture.summary["height_m"] / true_height - 1) * 100
                     true_focal = cameras.select(list(capture.cameras.names)).focal.double()
                     result["focal_error_max_percent"] = float(
                         (capture.cameras.focal.double() / true_focal - 1).abs().max() * 100)
@@ -211,7 +215,7 @@ def main() -> None:
     if arguments.json is not None:
         arguments.json.write_text(json.dumps([row for rows in table.values() for row in rows], indent=1))
     keys = ["mpjpe_camera_aligned", "pa_mpjpe", "pelvis_aligned_mpjpe", "pa_mpvpe_full", "pa_mpvpe_body",
-            "pa_mpvpe_hands", "pa_mpvpe_face", "rig_rotation_max_deg", "focal_error_max_percent"]
+            "pa_mpvpe_hands", "pa_mpvpe_face", "rig_rotation_max_deg", "focal_error_max_percent", "height_error_percent"]
     print("| views | variant | " + " | ".join(keys) + " | sequences |")
     print("|---:|---|" + "---:|" * (len(keys) + 1))
     for (count, name), rows in sorted(table.items(), key=lambda item: (-item[0][0], item[0][1] != "full")):
