@@ -77,3 +77,14 @@ def test_refine_rig_refuses_what_it_cannot_solve(generator):
     visible[:, 1] = False  # nothing is seen twice
     with pytest.raises(ValueError, match="got 2 cameras and 0 tracks"):
         refine_rig(truth, pixels, visible, sigma)
+
+
+def test_refine_rig_removes_known_lens_distortion_first(generator):
+    truth = random_cameras(3, generator, distortion_scale=0.2)  # the projections below are distorted
+    pixels, visible, sigma = tracks_of(truth, random_points(400, generator), 0.5, np.random.default_rng(3))
+    start = perturbed(truth, generator, reference=0)
+    start = Cameras(names=start.names, K=truth.K, dist=truth.dist, R=start.R, t=start.t, image_size=start.image_size)
+    refined = refine_rig(start, pixels, visible, sigma, reference=0, refine_focal=False).cameras
+    found = refined.R @ refined.R[0].T
+    assert np.degrees(float(roma.rotmat_geodesic_distance(found, truth.R @ truth.R[0].T).max())) < 0.2
+    torch.testing.assert_close(refined.dist, truth.dist)

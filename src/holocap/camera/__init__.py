@@ -8,7 +8,7 @@ from .alignment import average_relative_rotations, average_rotations, relative_r
 from .cameras import DEFAULT_LONG_SIDE_FOV_DEG, Y_UP_FROM_Z_UP, Cameras, default_intrinsics
 from .files import CameraFileError, load_cameras_json, load_qualisys_calibration, save_cameras_json
 from .pnp import MIN_PNP_POINTS, PnPError, PnPResult, solve_pnp
-from .projection import Projection, distort, project_points
+from .projection import Projection, distort, project_points, undistort_pixels
 from .self_calibration import RigRefinement, refine_rig
 
 __all__ = [
@@ -33,4 +33,5 @@ __all__ = [
     "save_cameras_json",
     "solve_pnp",
     "umeyama",
+    "undistort_pixels",
 ]

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import numpy as np
 import torch
 
 # Points nearer to the image plane than this (or behind it) are projected as if they were
@@ -78,3 +79,18 @@ def project_points(
         normalized = distort(normalized, dist)
     pixels = torch.matmul(normalized, K[..., :2, :2].transpose(-1, -2)) + K[..., :2, 2].unsqueeze(-2)
     return Projection(pixels, depth)
+
+
+def undistort_pixels(pixels: np.ndarray, K: np.ndarray, dist: np.ndarray | None = None,
+                     as_pixels: bool = False) -> np.ndarray:
+    """(N, 2) pixels with the lens distortion removed, OpenCV's model (NumPy, not differentiable).
+
+    Returns normalised camera coordinates (x/z, y/z), or with ``as_pixels`` ideal pinhole pixels
+    under the same K.
+    """
+    import cv2
+
+    points = np.ascontiguousarray(pixels, np.float64).reshape(-1, 1, 2)
+    K = np.asarray(K, np.float64)
+    dist = None if dist is None else np.asarray(dist, np.float64)
+    return cv2.undistortPoints(points, K, dist, P=K if as_pixels else None).reshape(-1, 2)

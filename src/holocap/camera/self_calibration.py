@@ -27,6 +27,7 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from holocap.camera.cameras import Cameras
+from holocap.camera.projection import undistort_pixels
 
 # Smallest depth (metres, camera frame) a re-triangulated point may have in a view that sees it;
 # a point behind a camera is clamped there, so its residual is large but finite.
@@ -143,13 +144,8 @@ def _undistorted_pixels(pixels: np.ndarray, K: np.ndarray, dist: np.ndarray) -> 
     """(N, C, 2) pixels with each view's lens distortion removed (ideal pinhole pixels, same K)."""
     if not np.any(dist):
         return pixels.astype(np.float64)
-    import cv2
-
-    ideal = np.empty(pixels.shape, np.float64)
-    for c in range(pixels.shape[1]):
-        points = np.ascontiguousarray(pixels[:, c], np.float64).reshape(-1, 1, 2)
-        ideal[:, c] = cv2.undistortPoints(points, K[c], dist[c], P=K[c]).reshape(-1, 2)
-    return ideal
+    return np.stack([undistort_pixels(pixels[:, c], K[c], dist[c], as_pixels=True)
+                     for c in range(pixels.shape[1])], axis=1)
 
 
 def _triangulate(P: np.ndarray, pixels: np.ndarray, weights: np.ndarray) -> np.ndarray:

@@ -20,6 +20,7 @@ import numpy as np
 import roma
 import torch
 
+from holocap.camera import undistort_pixels
 from holocap.model.landmarks import LandmarkSet
 from holocap.observe import Observations
 
@@ -86,8 +87,7 @@ def epipolar_inliers(reference_pixels: np.ndarray, reference_visible: np.ndarray
     both = reference_visible & visible & np.isfinite(reference_pixels).all(-1) & np.isfinite(pixels).all(-1)
     if both.sum() < MIN_CORRESPONDENCES:
         return 0
-    first = cv2.undistortPoints(reference_pixels[both].reshape(-1, 1, 2).astype(np.float64), K_reference, None)
-    second = cv2.undistortPoints(pixels[both].reshape(-1, 1, 2).astype(np.float64), K, None)
+    first, second = undistort_pixels(reference_pixels[both], K_reference), undistort_pixels(pixels[both], K)
     focal = 0.5 * (K_reference[0, 0] + K[0, 0])
     _, inliers = cv2.findEssentialMat(first, second, focal=1.0, pp=(0.0, 0.0), method=cv2.RANSAC, prob=0.999,
                                       threshold=threshold_px / focal)

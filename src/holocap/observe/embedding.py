@@ -14,16 +14,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from holocap.camera import undistort_pixels
 from holocap.model import LandmarkSet
 from holocap.model.embedding import fit_vertex_combination
-
-
-def undistort_pixels(pixels: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
-    """(N, 2) pixels → (N, 2) normalised camera coordinates (x/z, y/z), OpenCV's model."""
-    import cv2
-
-    points = np.ascontiguousarray(pixels, np.float64).reshape(-1, 1, 2)
-    return cv2.undistortPoints(points, np.asarray(K, np.float64), np.asarray(dist, np.float64)).reshape(-1, 2)
 
 
 def triangulate(pixels: np.ndarray, visible: np.ndarray, cameras, weights: np.ndarray | None = None,
