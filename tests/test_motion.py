@@ -46,6 +46,18 @@ def test_reader_parses_a_cmu_file():
     assert rest[motion.index("LeftFoot"), 1] < rest[motion.index("LeftLeg"), 1] < rest[motion.index("LeftUpLeg"), 1]
 
 
+def test_continuous_windows_split_the_samples_at_their_cuts():
+    # The samples hold three windows each, far apart in their takes (the data's README).
+    assert read_bvh(sample("02_06.bvh")).continuous_windows() == [(0, 5), (5, 10), (10, 15)]
+    assert read_bvh(sample("07_01_b.bvh")).continuous_windows() == [(0, 7), (7, 14), (14, 21)]
+    # A file without cuts is one window.
+    motion = read_bvh(sample("02_06.bvh"))
+    first = motion.continuous_windows()[0]
+    motion.euler_degrees, motion.root_translation = (motion.euler_degrees[slice(*first)],
+                                                     motion.root_translation[slice(*first)])
+    assert motion.continuous_windows() == [(0, 5)]
+
+
 HEADER = """HIERARCHY
 ROOT Hips
 {

@@ -115,6 +115,18 @@ def test_scene_sampler_is_deterministic_and_frames_the_subject(model, regions):
             assert (pixels >= -0.5).all() and (pixels[:, 0] <= width - 0.5).all() and (pixels[:, 1] <= height - 0.5).all()
 
 
+def test_sampled_motion_never_crosses_a_cut_of_its_clip(model, regions):
+    # Every sample clip joins three windows far apart in time; 20 frames from one of them must
+    # move the body a little per frame, never teleport it (as the unsplit clips did, by ~0.9 m).
+    config = tiny_config(num_views=1, num_frames=20)
+    for seed in range(4):
+        scene = sample_scene(model, regions, seed, config)
+        with torch.no_grad():
+            joints = model(scene.params, vertices=False).joints
+        step = (joints[1:] - joints[:-1]).norm(dim=-1).mean(-1)
+        assert step.max() < 0.05, (seed, step.max())
+
+
 def test_identities_cover_sexes_and_ages(model, regions):
     from holocap.synth.scene import sample_identity
 

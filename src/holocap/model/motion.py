@@ -94,6 +94,25 @@ class BvhMotion:
             positions[joint] = self.offsets[joint] + (positions[parent] if parent >= 0 else 0.0)
         return positions @ BVH_TO_MODEL.T
 
+    def continuous_windows(self, cut_factor: float = 6.0, min_cut_fraction: float = 0.05) -> list[tuple[int, int]]:
+        """[start, stop) frame ranges without a cut, in order.
+
+        A file may join separate takes or windows of one take (the CMU samples of
+        ``../shared/data/cmu_bvh_samples`` hold three windows each, far apart in time): a cut is a
+        frame step whose mean joint displacement exceeds ``cut_factor`` × the file's median step
+        and ``min_cut_fraction`` of the skeleton's rest height. Played across a cut, a clip
+        teleports the person, which no video shows.
+        """
+        if self.num_frames < 2:
+            return [(0, self.num_frames)]
+        _, positions = self.forward_kinematics()
+        steps = np.linalg.norm(np.diff(positions, axis=0), axis=-1).mean(-1)  # (F − 1,)
+        rest = self.rest_positions()
+        height = float(np.ptp(rest[:, 1])) or 1.0
+        cuts = np.flatnonzero(steps > max(cut_factor * float(np.median(steps)), min_cut_fraction * height)) + 1
+        bounds = [0, *cuts.tolist(), self.num_frames]
+        return [(start, stop) for start, stop in zip(bounds[:-1], bounds[1:])]
+
     def forward_kinematics(self) -> tuple[np.ndarray, np.ndarray]:
         """World rotations (F, J, 3, 3) and head positions (F, J, 3), in model axes and file units."""
         local = self.local_rotations()

@@ -178,18 +178,23 @@ def _resample(params: HumanParams, num_frames: int, rng: np.random.Generator, fr
 
 def sample_body_motion(model: HumanModel, identity: HumanParams, config: SceneConfig, rng: np.random.Generator
                        ) -> tuple[HumanParams, float, dict]:
-    """A CMU BVH clip retargeted onto this body (mirrored with probability 1/2), a random window,
+    """A CMU BVH clip retargeted onto this body (mirrored with probability 1/2), a random window
+    of one of its continuous stretches (``BvhMotion.continuous_windows``: never across a cut),
     turned to a random heading and put on the floor (y = 0) at the origin."""
     from holocap.model.motion import read_bvh, retarget_bvh
 
     files = config.resolved_motion_files()
     path = files[int(rng.integers(len(files)))]
     motion = read_bvh(path)
-    params = retarget_bvh(model, motion, body=identity)
+    stretches = motion.continuous_windows()
+    lengths = np.array([stop - start for start, stop in stretches], dtype=float)
+    first, last = stretches[int(rng.choice(len(stretches), p=lengths / lengths.sum()))]
+    params = retarget_bvh(model, motion, body=identity).frames(list(range(first, last)))
     mirrored = bool(rng.random() < 0.5)
     if mirrored:
         params = model.mirror(params)
     params, fps, window = _resample(params, config.num_frames, rng, motion.frame_time)
+    window = {**window, "start": first + window["start"], "stretch": [first, last]}
     params = params.replace(body_shape=identity.body_shape, face_shape=identity.face_shape,
                             hand_shape=identity.hand_shape)
     heading = float(rng.uniform(-math.pi, math.pi))
