@@ -22,8 +22,8 @@ truth, in mm:
 
 ``--ablations`` adds, with all views and with one view, the paper's ablations (no DNN init, no
 optimisation, uniform σ, no pose prior, no temporal term), holocap's own (no left/right
-relabelling, no self-calibration of the rig) and a diagnostic with the true intrinsics (how much
-the field-of-view prior costs).
+relabelling, no self-calibration of the rig) and two diagnostics: the true intrinsics (how much
+the field-of-view prior costs) and, with several views, the true cameras (the body's own error).
 """
 
 from __future__ import annotations
@@ -135,6 +135,8 @@ def variants(observations, cameras, chosen: list[int], iterations: int, priors: 
     if not ablations:
         return
     yield "known intrinsics (diagnostic)", observations, replace(full, intrinsics=cameras.K.double().numpy()[chosen]), priors
+    if len(chosen) > 1:  # the body's error with the rig's error taken out
+        yield "known cameras (diagnostic)", observations, replace(full, cameras=cameras.select(chosen)), priors
     yield "no DNN init", observations, replace(full, initialise_from_detector=False), priors
     yield "no optimisation", observations, replace(full, optimise=False), priors
     yield "no left/right relabelling", observations, replace(full, relabel_swaps=False), priors

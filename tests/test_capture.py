@@ -102,6 +102,32 @@ def test_known_intrinsics_are_kept_and_the_ablation_switches(model, generator):
     assert neutral.params.body_pose.abs().max() == 0.0
 
 
+def test_a_known_calibration_is_kept_and_gives_the_metric_body(model, generator):
+    # Lenses 1.4x off the field-of-view prior: only the calibration can know them.
+    observations, cameras, truth, sets = synthetic_capture_problem(model, generator, frames=3, focal_scale=1.4)
+    sizes = cameras.image_size.numpy()
+    capture = fit_observations(model, observations, sizes, landmark_sets=sets,
+                               options=CaptureOptions(iterations=15, estimate_time_offsets=False, cameras=cameras))
+    assert capture.cameras.names == cameras.names
+    np.testing.assert_allclose(capture.cameras.K.double().numpy(), cameras.K.numpy(), rtol=1e-6)
+    # The world moved (y up, floor at 0), the rig did not: relative poses and baselines are the calibration's.
+    found = capture.cameras.R.double() @ capture.cameras.R[0].double().T
+    assert roma.rotmat_geodesic_distance(found, cameras.R @ cameras.R[0].T).max() < np.radians(0.01)
+    np.testing.assert_allclose(torch.cdist(capture.cameras.centers.double(), capture.cameras.centers.double()),
+                               torch.cdist(cameras.centers, cameras.centers), atol=1e-4)
+    # No similarity to fit: the cameras fix the scale, so the body's joints are metric.
+    joints = body_joint_set()
+    with torch.no_grad():
+        estimate = model(capture.params, landmark_sets=[joints], vertices=False).landmarks["body_joints"].double()
+        expected = model(truth, landmark_sets=[joints], vertices=False).landmarks["body_joints"].double()
+    in_camera = estimate @ capture.cameras.R.double()[0].T + capture.cameras.t.double()[0]
+    true_in_camera = expected @ cameras.R[0].T + cameras.t[0]
+    assert (in_camera - true_in_camera).norm(dim=-1).mean() < 0.01  # measured mm: exact detections
+    with pytest.raises(CaptureError, match="calibration has 2 camera"):
+        fit_observations(model, observations, sizes, landmark_sets=sets,
+                         options=CaptureOptions(cameras=cameras.select([0, 1]), estimate_time_offsets=False))
+
+
 def test_a_camera_that_never_sees_the_person_is_dropped_and_no_person_is_an_error(model, generator):
     observations, cameras, _, sets = synthetic_capture_problem(model, generator, frames=3)
     visible = observations.visible.copy()

@@ -65,3 +65,39 @@ def test_rig_and_placement_from_per_frame_pnp(model, generator):
     global_orient, transl = placement_from_view_poses(views[0])
     expected = cameras.R[0] @ R_body
     assert roma.rotmat_geodesic_distance(roma.rotvec_to_rotmat(global_orient.double()), expected).max() < 0.02
+
+
+def test_triangulation_drops_a_wrong_view_and_placement_moves_the_body_onto_the_points(model, generator):
+    from holocap.camera import triangulate_tracks
+    from holocap.fit.initialise import placement_on_points
+
+    cameras = look_at_cameras([[0.0, 0.2, 3.0], [2.7, 0.5, 1.2], [-2.5, 0.1, -1.8], [0.3, 1.5, -3.0]])
+    joints = body_joint_set()
+    frames = 3
+    truth = random_params(model, frames, generator, pose_std=0.1).replace(
+        global_orient=torch.tensor([[0.0, 2.5, 0.0]]).repeat(frames, 1),
+        transl=torch.tensor([[0.2, 0.0, -0.1]]).repeat(frames, 1))
+    with torch.no_grad():
+        points = model(truth, landmark_sets=[joints], vertices=False).landmarks["body_joints"].double()
+    pixels = cameras.project(points[:, None].expand(-1, 4, -1, -1)).pixels.numpy()  # (F, C, L, 2)
+    pixels = pixels + np.random.default_rng(0).normal(0, 0.5, pixels.shape)
+    pixels[:, 3] += 80.0  # one view found someone else
+    tracks = np.swapaxes(pixels, 1, 2).reshape(-1, 4, 2)
+    visible, sigma = np.ones(tracks.shape[:2], bool), np.full(tracks.shape[:2], 1.0)
+    found, accepted, used = triangulate_tracks(cameras, tracks, visible, sigma)
+    assert accepted.all() and not used[:, 3].any() and used[:, :3].all()
+    assert np.abs(found - points.reshape(-1, 3).numpy()).max() < 0.01  # metres
+    # Kept, the wrong view moves every point (what the fit's start would otherwise inherit).
+    kept, _, _ = triangulate_tracks(cameras, tracks, visible, sigma, max_normalised_error=1e6)
+    assert np.linalg.norm(kept - points.reshape(-1, 3).numpy(), axis=-1).mean() > 0.02
+
+    # A start turned the wrong way round (a view seen from behind, read as facing it) and 1 m off.
+    start = truth.replace(global_orient=torch.tensor([[0.0, 2.5 - np.pi, 0.0]]).repeat(frames, 1),
+                          transl=torch.tensor([[1.2, 0.3, -0.1]]).repeat(frames, 1))
+    placement = placement_on_points(model, joints, start, found.reshape(frames, -1, 3),
+                                    accepted.reshape(frames, -1))
+    assert placement.placed.all()
+    with torch.no_grad():
+        placed = model(placement.params, landmark_sets=[joints], vertices=False).landmarks["body_joints"]
+    assert (placed.double() - points).norm(dim=-1).mean() < 0.01
+    torch.testing.assert_close(placement.params.body_shape, start.body_shape)

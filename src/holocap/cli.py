@@ -226,12 +226,15 @@ def capture(
     window: int = typer.Option(200, min=10, help="Longer videos are fitted in windows of this many frames."),
     overlap: int = typer.Option(20, min=0, help="Frames shared by consecutive windows (cross-faded)."),
     stop: int = typer.Option(None, min=2, help="Use only the first STOP frames of every input."),
+    calibration: Path = typer.Option(None, help="A known calibration (cameras.json or Qualisys .qca.txt), "
+                                                "kept as it is; cameras matched to inputs by name, else in order."),
 ) -> None:
     """Capture the person: observe, initialise, calibrate, fit, and write OUT/ (docs/FORMAT.md).
 
-    No calibration is needed: cameras come from the person. Detections are cached, so a re-run
-    after an interruption resumes.
+    No calibration is needed: cameras come from the person (or from --calibration, when known).
+    Detections are cached, so a re-run after an interruption resumes.
     """
+    from holocap.camera import CameraFileError, load_calibration
     from holocap.export import ExportError, export_capture
     from holocap.fit.capture import CaptureError, CaptureOptions, capture_inputs
     from holocap.io import InputError
@@ -239,11 +242,13 @@ def capture(
 
     inputs = inputs or embedded_sample_videos()
     try:
+        cameras = None if calibration is None else load_calibration(calibration)
         model = HumanModel()
-        options = CaptureOptions(iterations=iterations, height=height, window=window, overlap=overlap)
+        options = CaptureOptions(iterations=iterations, height=height, window=window, overlap=overlap,
+                                 cameras=cameras)
         result = capture_inputs(inputs, out, options, model=model, stop=stop)
         animation = export_capture(out, "glb", model=model)  # what animators open first
-    except (InputError, CaptureError, LandmarkSetError, ExportError) as error:
+    except (InputError, CaptureError, CameraFileError, LandmarkSetError, ExportError) as error:
         typer.echo(f"error: {error}", err=True)
         raise typer.Exit(1)
     except KeyboardInterrupt:

@@ -6,10 +6,11 @@ Conventions and file formats: docs/CAMERAS.md.
 
 from .alignment import average_relative_rotations, average_rotations, relative_rotations, umeyama
 from .cameras import DEFAULT_LONG_SIDE_FOV_DEG, Y_UP_FROM_Z_UP, Cameras, default_intrinsics
-from .files import CameraFileError, load_cameras_json, load_qualisys_calibration, save_cameras_json
+from .files import CameraFileError, load_calibration, load_cameras_json, load_qualisys_calibration, save_cameras_json
 from .pnp import MIN_PNP_POINTS, PnPError, PnPResult, solve_pnp
 from .projection import Projection, distort, project_points, undistort_pixels
 from .self_calibration import RigRefinement, refine_rig
+from .triangulation import triangulate_tracks
 
 __all__ = [
     "DEFAULT_LONG_SIDE_FOV_DEG",
@@ -25,6 +26,7 @@ __all__ = [
     "average_rotations",
     "default_intrinsics",
     "distort",
+    "load_calibration",
     "load_cameras_json",
     "load_qualisys_calibration",
     "project_points",
@@ -32,6 +34,7 @@ __all__ = [
     "relative_rotations",
     "save_cameras_json",
     "solve_pnp",
+    "triangulate_tracks",
     "umeyama",
     "undistort_pixels",
 ]

@@ -245,3 +245,13 @@ def load_qualisys_calibration(path: str | os.PathLike, dtype: torch.dtype = torc
     except ValueError as error:
         raise CameraFileError(f"{path}: {error}") from error
     return cameras.transform_world(Y_UP_FROM_Z_UP).to(dtype=dtype)
+
+
+def load_calibration(path: str | os.PathLike, dtype: torch.dtype = torch.float64) -> Cameras:
+    """A calibration file by its name: holocap's ``cameras.json`` or a Qualisys ``.qca.txt``."""
+    path = Path(path)
+    if path.name.endswith(".qca.txt"):
+        return load_qualisys_calibration(path, dtype)
+    if path.suffix == ".json":
+        return load_cameras_json(path, dtype)
+    raise CameraFileError(f"{path}: not a calibration holocap reads (cameras.json or a Qualisys .qca.txt)")

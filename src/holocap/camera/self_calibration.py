@@ -27,11 +27,7 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from holocap.camera.cameras import Cameras
-from holocap.camera.projection import undistort_pixels
-
-# Smallest depth (metres, camera frame) a re-triangulated point may have in a view that sees it;
-# a point behind a camera is clamped there, so its residual is large but finite.
-MIN_DEPTH_M = 1e-3
+from holocap.camera.triangulation import MIN_DEPTH_M, ideal_pixels, triangulate
 
 
 @dataclass
@@ -90,7 +86,7 @@ def refine_rig(cameras: Cameras, pixels: np.ndarray, visible: np.ndarray, sigma:
     R0 = cameras.R.detach().cpu().double().numpy()
     t0 = cameras.t.detach().cpu().double().numpy()
     dist = cameras.dist.detach().cpu().double().numpy()
-    ideal = _undistorted_pixels(np.nan_to_num(pixels[tracks]), K0, dist)  # (N, C, 2)
+    ideal = ideal_pixels(np.nan_to_num(pixels[tracks]), K0, dist)  # (N, C, 2)
     centres0 = -np.einsum("cji,cj->ci", R0, t0)
     baseline0 = _mean_baseline(centres0, reference)
     moving = np.ones(count, bool)
@@ -112,8 +108,9 @@ def refine_rig(cameras: Cameras, pixels: np.ndarray, visible: np.ndarray, sigma:
     def residuals(x: np.ndarray) -> np.ndarray:
         K, R, t, log_focal = unpack(x)
         P = K @ np.concatenate([R, t[:, :, None]], axis=2)  # (C, 3, 4)
-        points = _triangulate(P, ideal, weights)
+        points = triangulate(P, ideal, weights)
         projected = np.einsum("cij,ncj->nci", P[:, :, :3], points[:, None, :].repeat(count, 1)) + P[None, :, :, 3]
+        # A point behind a camera is clamped to MIN_DEPTH_M there: its residual is large but finite.
         depth = np.maximum(projected[..., 2:], MIN_DEPTH_M)
         error = ((projected[..., :2] / depth - ideal) * weights[..., None]).ravel()
         # The Cauchy loss is applied here, not by the solver, so that it spares the focal prior
@@ -138,26 +135,3 @@ def refine_rig(cameras: Cameras, pixels: np.ndarray, visible: np.ndarray, sigma:
 def _mean_baseline(centres: np.ndarray, reference: int) -> float:
     others = np.delete(centres, reference, axis=0)
     return float(np.linalg.norm(others - centres[reference], axis=1).mean())
-
-
-def _undistorted_pixels(pixels: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
-    """(N, C, 2) pixels with each view's lens distortion removed (ideal pinhole pixels, same K)."""
-    if not np.any(dist):
-        return pixels.astype(np.float64)
-    return np.stack([undistort_pixels(pixels[:, c], K[c], dist[c], as_pixels=True)
-                     for c in range(pixels.shape[1])], axis=1)
-
-
-def _triangulate(P: np.ndarray, pixels: np.ndarray, weights: np.ndarray) -> np.ndarray:
-    """(N, 3) points from (C, 3, 4) projections, (N, C, 2) pixels and (N, C) weights.
-
-    Weighted linear least squares on the DLT rows with the point's last coordinate fixed to 1,
-    solved through 3 × 3 normal equations for all points at once: far faster than N SVDs, which
-    matters because the rig refinement triangulates every point at every cost evaluation.
-    """
-    rows_x = pixels[..., 0, None] * P[None, :, 2] - P[None, :, 0]  # (N, C, 4)
-    rows_y = pixels[..., 1, None] * P[None, :, 2] - P[None, :, 1]
-    rows = np.concatenate([rows_x, rows_y], axis=1) * np.concatenate([weights, weights], axis=1)[..., None]
-    A, b = rows[..., :3], -rows[..., 3]
-    normal = np.einsum("nki,nkj->nij", A, A)
-    return np.linalg.solve(normal, np.einsum("nki,nk->ni", A, b)[..., None])[..., 0]

@@ -19,9 +19,10 @@ import numpy as np
 import roma
 import torch
 
-from holocap.camera import Cameras, default_intrinsics, load_cameras_json, refine_rig, save_cameras_json
-from holocap.fit.initialise import (body_poses_in_view, placement_from_view_poses, pose_from_3d_points,
-                                    rig_from_view_poses)
+from holocap.camera import (Cameras, default_intrinsics, load_cameras_json, refine_rig, save_cameras_json,
+                            triangulate_tracks)
+from holocap.fit.initialise import (body_poses_in_view, placement_from_view_poses, placement_on_points,
+                                    pose_from_3d_points, rig_from_view_poses)
 from holocap.fit.solver import (BODY_VARIABLES, PLACEMENT_VARIABLES, FitWeights, Prior, SequenceFit, Stage,
                                StageReport, default_stages)
 from holocap.fit.mirror import relabel_swapped_readings
@@ -66,6 +67,11 @@ class CaptureOptions:
     estimate_time_offsets: estimate per-camera offsets from 2D motion (several views).
     intrinsics: (C, 3, 3) known camera matrices, one per input view, instead of the field-of-view
         prior (``holocap.camera.default_intrinsics``); they are then kept fixed.
+    cameras: a known calibration (intrinsics, distortion and extrinsics;
+        ``holocap.camera.load_calibration``), one camera per view: matched by name when its names
+        are the views' names, otherwise taken in the views' order. The
+        rig is then kept as it is (no rig initialisation, self-calibration or camera refinement);
+        the body shape is still fitted, at the calibration's scale.
     initialise_from_detector: start from IK on the detector's 3D pose (False: the neutral pose
         facing the reference camera — the paper's "no DNN init" ablation).
     optimise: run the staged L-BFGS (False: keep the initialisation — the "no optimisation" ablation).
@@ -83,6 +89,7 @@ class CaptureOptions:
     estimate_time_offsets: bool = True
     weights: FitWeights = field(default_factory=FitWeights)
     intrinsics: np.ndarray | None = None
+    cameras: Cameras | None = None
     initialise_from_detector: bool = True
     optimise: bool = True
     relabel_swaps: bool = True
@@ -273,6 +280,14 @@ def fit_observations(model: HumanModel, observations: Observations, image_sizes:
     if options.intrinsics is not None and np.shape(options.intrinsics) != (len(observations.camera_names), 3, 3):
         raise CaptureError(f"intrinsics: expected one 3x3 matrix per view ({len(observations.camera_names)}), "
                            f"got an array of shape {np.shape(options.intrinsics)}")
+    if options.cameras is not None:
+        if options.intrinsics is not None:
+            raise CaptureError("give either known intrinsics or a known calibration (cameras), not both")
+        if len(options.cameras) != len(observations.camera_names):
+            raise CaptureError(f"the calibration has {len(options.cameras)} camera(s) "
+                               f"({', '.join(options.cameras.names)}) for {len(observations.camera_names)} view(s)")
+        if sorted(options.cameras.names) == sorted(observations.camera_names):
+            options = replace(options, cameras=options.cameras.select(list(observations.camera_names)))
     if options.window is not None and not 0 <= options.overlap < options.window:
         raise CaptureError(f"window overlap must be in [0, window): got overlap {options.overlap} "
                            f"for a window of {options.window} frames")
@@ -289,9 +304,14 @@ def fit_observations(model: HumanModel, observations: Observations, image_sizes:
     image_sizes = np.asarray(image_sizes)[kept]
     frames, count, _ = observations.shape
     names = observations.camera_names
+    known_rig = None
+    if options.cameras is not None:
+        known_rig = _calibration_for_views(options.cameras.select(list(kept)), list(names), image_sizes)
     # The reference view: the one that sees the most landmarks (the paper: lowest mean σ).
     reference = int(np.argmax(observations.visible.sum(axis=(0, 2))))
-    if options.intrinsics is not None:
+    if known_rig is not None:
+        K = known_rig.K
+    elif options.intrinsics is not None:
         K = torch.as_tensor(np.asarray(options.intrinsics, dtype=np.float64)[kept])
     else:
         K = torch.stack([default_intrinsics(int(w), int(h)) for w, h in image_sizes])
@@ -321,11 +341,11 @@ def fit_observations(model: HumanModel, observations: Observations, image_sizes:
                         timings, warnings_list)
     window = options.window
     if window is None or frames <= window:
-        fitted = span.fit(observations, body_shape, offset_check=offset_check)
+        fitted = span.fit(observations, body_shape, cameras=known_rig, offset_check=offset_check)
         params, cameras, windows = fitted.params, fitted.cameras, []
     else:
         params, cameras, fitted, windows = _fit_in_windows(span, observations, body_shape, window, options.overlap,
-                                                           offset_check)
+                                                           offset_check, known_rig)
     if fitted.offsets_accepted:
         observations, time_offsets = offset_check.applied, offset_check.offsets
     cameras = Cameras(names=list(cameras.names), K=cameras.K, dist=cameras.dist, R=cameras.R, t=cameras.t,
@@ -364,6 +384,27 @@ def fit_observations(model: HumanModel, observations: Observations, image_sizes:
         summary["windows"] = windows
     return Capture(params, cameras.to(dtype=torch.float32), confidence, errors,
                    observations.timestamps[:, reference].astype(np.float64), summary)
+
+
+# A calibration's image size may differ from its video's by this fraction per axis and be used
+# as it is: the Pose2Sim demo's Qualisys cameras read out 1088 sensor columns for 1080-wide videos.
+CALIBRATION_SIZE_TOLERANCE = 0.01
+
+
+def _calibration_for_views(calibration: Cameras, names: list[str], image_sizes: np.ndarray) -> Cameras:
+    """The calibration's cameras (float64) named as the views they belong to, with intrinsics
+    scaled where a view's frames are a uniformly resized version of the calibrated images."""
+    K = calibration.K.double().clone()
+    for index, (calibrated, size) in enumerate(zip(calibration.image_size.tolist(), np.asarray(image_sizes).tolist())):
+        ratio = np.asarray(size, dtype=float) / np.asarray(calibrated, dtype=float)
+        if np.abs(ratio - 1).max() <= CALIBRATION_SIZE_TOLERANCE:
+            continue
+        if abs(ratio[0] - ratio[1]) > CALIBRATION_SIZE_TOLERANCE * ratio.mean():
+            raise CaptureError(f"calibration camera '{calibration.names[index]}' is for {calibrated[0]}x{calibrated[1]} "
+                               f"images, its view '{names[index]}' is {size[0]}x{size[1]} (a different aspect ratio)")
+        K[index, :2] *= float(ratio.mean())
+    return Cameras(names=names, K=K, dist=calibration.dist.double(), R=calibration.R.double(),
+                   t=calibration.t.double(), image_size=torch.as_tensor(np.asarray(image_sizes)))
 
 
 @dataclass
@@ -411,13 +452,13 @@ class _SpanProblem:
     warnings: list[str]
 
     def fit(self, observations: Observations, body_shape: torch.Tensor, cameras: Cameras | None = None,
-            frame_gap: float = 1.0, offset_check: _OffsetCheck | None = None) -> _SpanFit:
+            fixed_shape: bool = False, frame_gap: float = 1.0, offset_check: _OffsetCheck | None = None) -> _SpanFit:
         """Initialise and fit one span of frames.
 
         Without ``cameras``, the rig is initialised (PnP, rotation averaging) and self-calibrated,
-        then kept (or, without self-calibration, refined with the body in stage 3), and the body
-        shape is fitted (unless the height fixes it). With
-        ``cameras`` (a window of a long capture), they and ``body_shape`` stay fixed. ``frame_gap``:
+        then kept (or, without self-calibration, refined with the body in stage 3). ``cameras`` (a
+        known calibration, or the rig of a long capture's first pass) stay fixed. The body shape is
+        fitted unless ``fixed_shape`` (a window of a long capture) or the height fixes it. ``frame_gap``:
         the mean number of video frames between consecutive frames of the span; the temporal
         weight is divided by its square, since motion between frames k apart is about k times larger.
         ``offset_check``: time offsets to accept only if the initial rig's bundle adjustment explains
@@ -430,7 +471,7 @@ class _SpanProblem:
         stage_start = time.perf_counter()
         initial = _initial_params(self.model, observations, self.landmark_sets, reference, options, body_shape,
                                   self.priors)
-        if cameras is not None:
+        if fixed_shape:
             initial = initial.replace(body_shape=body_shape)
         body_frame = initial.replace(global_orient=torch.zeros_like(initial.global_orient),
                                      transl=torch.zeros_like(initial.transl))
@@ -438,8 +479,8 @@ class _SpanProblem:
             output = self.model(body_frame, landmark_sets=self.landmark_sets, vertices=False)
         body_points = torch.cat([output.landmarks[s.name] for s in self.landmark_sets], dim=1).double().numpy()
         views_to_place = range(count) if cameras is None else [reference]
-        views = {c: body_poses_in_view(body_points, observations.mean[:, c], observations.visible[:, c],
-                                       K[c].numpy()) for c in views_to_place}
+        views = {c: body_poses_in_view(body_points, observations.mean[:, c], observations.visible[:, c], K[c].numpy(),
+                                       None if cameras is None else cameras.dist[c].numpy()) for c in views_to_place}
         if not views[reference].ok.any():
             raise CaptureError(f"the body could not be placed in the reference view '{names[reference]}'")
         calibration = None
@@ -454,11 +495,12 @@ class _SpanProblem:
             fixed = False
         else:
             fixed = True
-        global_orient, transl = placement_from_view_poses(views[reference])
+        global_orient, transl = placement_from_view_poses(views[reference], cameras.R[reference].double().numpy(),
+                                                          cameras.t[reference].double().numpy())
         initial = initial.replace(global_orient=global_orient, transl=transl)
         self._time("initialise", stage_start)
         offsets_accepted = False
-        if offset_check is not None and not fixed:
+        if offset_check is not None:
             self._tell("check time offsets")
             stage_start = time.perf_counter()
             offsets_accepted = self._offsets_agree(observations, offset_check, cameras)
@@ -474,6 +516,11 @@ class _SpanProblem:
         # the body model (stage 3) pulls it towards the embedding's errors — on the Pose2Sim demo
         # it took the largest rotation error from 1.5° to 2.4° (docs/BENCHMARKS.md).
         rig_settled = fixed or (calibration is not None and "skipped" not in calibration)
+        if count > 1 and options.initialise_from_detector:
+            self._tell("place on triangulation")
+            stage_start = time.perf_counter()
+            initial = self._placed_on_triangulation(observations, cameras, initial)
+            self._time("place on triangulation", stage_start)
         weights = replace(options.weights, temporal=options.weights.temporal / frame_gap ** 2)
         fit = SequenceFit(self.model, self.landmark_sets, observations, cameras, initial, self.priors,
                           weights, reference_camera=reference)
@@ -481,7 +528,7 @@ class _SpanProblem:
         for stage in default_stages(count, options.iterations) if options.optimise else []:
             if rig_settled and stage.name == "cameras":
                 stage = Stage("refine", PLACEMENT_VARIABLES + BODY_VARIABLES, stage.iterations)
-            if options.height is not None or fixed:
+            if options.height is not None or fixed_shape:
                 stage = _without(stage, "body_shape")
             if options.intrinsics is not None:
                 stage = _without(stage, "camera_log_focal")
@@ -491,6 +538,31 @@ class _SpanProblem:
         params = fit.params().map(lambda value: value.detach())
         params = params.replace(expression=params.expression.clamp(0.0, 1.0))
         return _SpanFit(params, cameras if rig_settled else fit.cameras(), reports, calibration, offsets_accepted)
+
+    def _placed_on_triangulation(self, observations: Observations, cameras: Cameras,
+                                 initial: HumanParams) -> HumanParams:
+        """The start moved onto the body landmarks triangulated from every view (``placement_on_points``).
+
+        The reference view's PnP and 3D reading alone can be wrong by metres in frames where the
+        detector misread the person (on a synthetic sequence, 1.2 m in the frames a view saw the
+        person from behind), from which the fit does not recover: its robust reprojection term
+        saturates. The other views' agreement settles where the body is.
+        """
+        body = self.landmark_sets[0]
+        rows = observations.set_slice(body.name)
+        frames, count, landmarks = observations.shape[0], observations.shape[1], rows.stop - rows.start
+
+        def tracks(array: np.ndarray) -> np.ndarray:  # (F, C, L, ...) → (F·L, C, ...)
+            return np.swapaxes(array[:, :, rows], 1, 2).reshape(frames * landmarks, count, *array.shape[3:])
+
+        points, accepted, _ = triangulate_tracks(cameras, tracks(observations.mean), tracks(observations.visible),
+                                                 tracks(observations.sigma))
+        pose_prior = {"pose": self.priors["pose"]} if "pose" in self.priors else None
+        placement = placement_on_points(self.model, body, initial, points.reshape(frames, landmarks, 3),
+                                        accepted.reshape(frames, landmarks), pose_prior, self.options.iterations)
+        logger.info("placed %d of %d frames on triangulated landmarks, %d re-posed", placement.placed.sum(), frames,
+                    placement.reposed.sum())
+        return placement.params
 
     def _offsets_agree(self, observations: Observations, check: _OffsetCheck, cameras: Cameras) -> bool:
         """Whether the rig fits the detections better shifted by the offsets (in whole frames) than not.
@@ -539,18 +611,18 @@ def window_spans(frames: int, window: int, overlap: int) -> list[tuple[int, int]
 
 
 def _fit_in_windows(span: _SpanProblem, observations: Observations, body_shape: torch.Tensor, window: int,
-                    overlap: int, offset_check: _OffsetCheck | None
+                    overlap: int, offset_check: _OffsetCheck | None, known_rig: Cameras | None
                     ) -> tuple[HumanParams, Cameras, _SpanFit, list[dict]]:
     """A long capture with memory bounded by the window.
 
     A first pass fits ``window`` frames spread evenly over the whole sequence, which gives the
-    rig and the body shape (one person, one rig, all of the motion seen). Then consecutive
+    rig (unless ``known_rig``) and the body shape (one person, one rig, all of the motion seen). Then consecutive
     windows of ``window`` frames sharing ``overlap`` are fitted with those kept fixed, and cross-
     faded over each overlap (rotations by normalised quaternion interpolation).
     """
     frames = observations.shape[0]
     spread = np.unique(np.linspace(0, frames - 1, window).round().astype(int))
-    calibration = span.fit(observations.select_frames(spread), body_shape,
+    calibration = span.fit(observations.select_frames(spread), body_shape, cameras=known_rig,
                            frame_gap=(frames - 1) / (len(spread) - 1),
                            offset_check=None if offset_check is None else offset_check.select_frames(spread))
     if calibration.offsets_accepted:
@@ -558,7 +630,7 @@ def _fit_in_windows(span: _SpanProblem, observations: Observations, body_shape: 
     pieces, summaries = [], []
     for start, stop in window_spans(frames, window, overlap):
         fitted = span.fit(observations.select_frames(np.arange(start, stop)), calibration.params.body_shape,
-                          cameras=calibration.cameras)
+                          cameras=calibration.cameras, fixed_shape=True)
         pieces.append((start, stop, fitted.params))
         summaries.append({"frames": [start, stop],
                           "energy": fitted.reports[-1].energy_after if fitted.reports else None})
@@ -745,8 +817,10 @@ def fit_key(observations: Observations, image_sizes: np.ndarray, options: Captur
     and holocap itself (its code and its packaged priors and landmark sets, so that a changed
     checkout fits again even at the same version number)."""
     digest = hashlib.sha256()
+    rig = () if options.cameras is None else tuple(
+        getattr(options.cameras, name).detach().cpu().numpy() for name in ("K", "dist", "R", "t", "image_size"))
     for array in (observations.mean, observations.sigma, observations.visible, observations.timestamps,
-                  observations.world_pose, np.asarray(image_sizes)):
+                  observations.world_pose, np.asarray(image_sizes), *rig):
         if array is not None:
             digest.update(np.ascontiguousarray(array).tobytes())
     digest.update(repr((observations.camera_names, observations.landmark_sets, observations.detector,

@@ -6,7 +6,9 @@ on the HumanModel gives pose and proportions; PnP of the posed model's landmarks
 view's 2D detections then places the body in every view, frame by frame. With several views,
 each frame gives every camera's pose relative to the reference camera; robust averaging over
 frames (rotations on SO(3), translations by median) gives one rig — the whole body is used, not
-only the head, so blurred or small faces still work.
+only the head, so blurred or small faces still work. Once the rig is known, the body landmarks
+triangulated from all views place the body in every frame (``placement_on_points``), and re-pose
+it where one view's 3D reading disagrees with them.
 """
 
 from __future__ import annotations
@@ -18,13 +20,16 @@ import numpy as np
 import roma
 import torch
 
-from holocap.camera import PnPError, average_relative_rotations, relative_rotations, solve_pnp
+from holocap.camera import PnPError, average_relative_rotations, relative_rotations, solve_pnp, umeyama
 from holocap.fit.solver import FitWeights, ParamsOptimizer, Stage
 from holocap.model import HumanModel, HumanParams, LandmarkSet
+from holocap.model.params import PARAM_GROUP_BY_NAME
 
 logger = logging.getLogger(__name__)
 
 MIN_PNP_LANDMARKS = 6
+# A frame is placed on triangulated landmarks when at least this many of them are accepted.
+MIN_PLACEMENT_POINTS = 8
 
 
 class PointFit(ParamsOptimizer):
@@ -151,14 +156,88 @@ def rig_from_view_poses(views: list[ViewPoses], reference: int = 0) -> tuple[np.
     return rotations, translations, support
 
 
-def placement_from_view_poses(view: ViewPoses) -> tuple[torch.Tensor, torch.Tensor]:
-    """global_orient (F, 3) and transl (F, 3) placing the body in the reference camera's frame.
+def placement_from_view_poses(view: ViewPoses, camera_R: np.ndarray | None = None,
+                              camera_t: np.ndarray | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """global_orient (F, 3) and transl (F, 3) placing the body in the world of the view's camera.
 
-    Frames without a pose take the nearest frame's placement (fill-in for the fit to refine).
+    camera_R (3, 3), camera_t (3,): that camera's world-to-camera pose; None: the world is the
+    camera's own frame (a rig still to be built around the reference view). Frames without a pose
+    take the nearest frame's placement (fill-in for the fit to refine).
     """
     ok = np.flatnonzero(view.ok)
     if len(ok) == 0:
         raise ValueError("no frame gives a body pose in the reference view")
     nearest = ok[np.abs(np.arange(len(view.ok))[:, None] - ok[None]).argmin(axis=1)]
-    rotations = torch.as_tensor(view.R[nearest])
-    return roma.rotmat_to_rotvec(rotations).float(), torch.as_tensor(view.t[nearest]).float()
+    rotations, translations = view.R[nearest], view.t[nearest]
+    if camera_R is not None:  # x_world = Rᵀ (x_camera − t)
+        rotations = camera_R.T @ rotations
+        translations = (translations - camera_t) @ camera_R
+    return roma.rotmat_to_rotvec(torch.as_tensor(rotations)).float(), torch.as_tensor(translations).float()
+
+
+@dataclass
+class PointPlacement:
+    """Result of ``placement_on_points``: the parameters, which frames were placed on the points
+    (F,) and which of those were re-posed by inverse kinematics (F,)."""
+
+    params: HumanParams
+    placed: np.ndarray
+    reposed: np.ndarray
+
+
+def placement_on_points(model: HumanModel, landmark_set: LandmarkSet, initial: HumanParams, points: np.ndarray,
+                        accepted: np.ndarray, priors=None, iterations: int = 30,
+                        repose_rms_m: float = 0.06) -> PointPlacement:
+    """The start placed on 3D landmarks (triangulated from a rig), frame by frame.
+
+    Each frame with ``MIN_PLACEMENT_POINTS`` accepted points gets the rigid transform of the
+    posed body's landmarks onto them (global orientation and translation). Where the posed body
+    still misses them by more than ``repose_rms_m`` (RMS) — a pose read wrongly from one view, such
+    as a person seen from behind read as facing the camera — orientation and pose are re-fitted to
+    the points by inverse kinematics, then placed again. The body shape is left as it is.
+
+    Args:
+        points: (F, L, 3) world points matching ``landmark_set``; accepted: (F, L) bool.
+    """
+    frames = initial.num_frames
+    placed = accepted.sum(1) >= MIN_PLACEMENT_POINTS
+    reposed = np.zeros(frames, dtype=bool)
+    if not placed.any():
+        return PointPlacement(initial, placed, reposed)
+    params, misfit = _rigid_placement(model, landmark_set, initial, points, accepted, placed)
+    reposed = placed & (misfit > repose_rms_m)
+    if reposed.any():
+        index = np.flatnonzero(reposed)
+        targets = torch.as_tensor(np.nan_to_num(points[index]), dtype=model.dtype)
+        weights = torch.as_tensor(accepted[index], dtype=model.dtype)
+        fit = PointFit(model, landmark_set, targets, weights, params.frames(index), priors)
+        fit.run([Stage("pose", ("global_orient", "body_pose"), iterations)])
+        refitted = fit.params().map(lambda value: value.detach())
+        values = {}
+        for name, value in params.tensors().items():
+            if PARAM_GROUP_BY_NAME[name].per_frame:
+                value = value.clone()
+                value[index] = getattr(refitted, name).to(value.dtype)
+            values[name] = value
+        params, _ = _rigid_placement(model, landmark_set, HumanParams(**values), points, accepted, reposed)
+    return PointPlacement(params, placed, reposed)
+
+
+def _rigid_placement(model: HumanModel, landmark_set: LandmarkSet, params: HumanParams, points: np.ndarray,
+                     accepted: np.ndarray, frames: np.ndarray) -> tuple[HumanParams, np.ndarray]:
+    """``params`` with the chosen (F,) frames rigidly moved onto the points; RMS misfit (F,) of those (m)."""
+    body_frame = params.replace(global_orient=torch.zeros_like(params.global_orient),
+                                transl=torch.zeros_like(params.transl))
+    with torch.no_grad():
+        body = model(body_frame, landmark_sets=[landmark_set], vertices=False).landmarks[landmark_set.name].double()
+    index = np.flatnonzero(frames)
+    weights = torch.as_tensor(accepted[index], dtype=torch.float64)
+    targets = torch.as_tensor(np.nan_to_num(points[index]))
+    _, rotation, translation = umeyama(body[index], targets, with_scale=False, weights=weights)
+    moved = body[index] @ rotation.transpose(-1, -2) + translation[:, None]
+    misfit = np.full(params.num_frames, np.inf)
+    misfit[index] = (((moved - targets) ** 2).sum(-1) * weights).sum(1).div(weights.sum(1)).sqrt().numpy()
+    global_orient, transl = params.global_orient.clone(), params.transl.clone()
+    global_orient[index] = roma.rotmat_to_rotvec(rotation).to(global_orient.dtype)
+    transl[index] = translation.to(transl.dtype)
+    return params.replace(global_orient=global_orient, transl=transl), misfit
