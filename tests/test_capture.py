@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import roma
@@ -122,10 +124,11 @@ def test_a_known_calibration_is_kept_and_gives_the_metric_body(model, generator)
         expected = model(truth, landmark_sets=[joints], vertices=False).landmarks["body_joints"].double()
     in_camera = estimate @ capture.cameras.R.double()[0].T + capture.cameras.t.double()[0]
     true_in_camera = expected @ cameras.R[0].T + cameras.t[0]
-    assert (in_camera - true_in_camera).norm(dim=-1).mean() < 0.01  # measured mm: exact detections
-    with pytest.raises(CaptureError, match="calibration has 2 camera"):
+    assert (in_camera - true_in_camera).norm(dim=-1).mean() < 0.01  # measured 4 mm: exact detections, the true lenses
+    with pytest.raises(CaptureError, match="are not named as the views"):
         fit_observations(model, observations, sizes, landmark_sets=sets,
-                         options=CaptureOptions(cameras=cameras.select([0, 1]), estimate_time_offsets=False))
+                         options=CaptureOptions(cameras=replace(cameras.select([0, 1]), names=["a", "b"]),
+                                                estimate_time_offsets=False))
 
 
 def test_a_camera_that_never_sees_the_person_is_dropped_and_no_person_is_an_error(model, generator):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 from typer.testing import CliRunner
 
@@ -43,3 +44,28 @@ def test_capture_of_a_missing_file_says_which(tmp_path):
     result = CliRunner().invoke(app, ["capture", str(tmp_path / "nothere.mp4"), "-o", str(tmp_path / "out")])
     assert result.exit_code == 1
     assert "nothere.mp4" in result.output and "Traceback" not in result.output
+
+
+def test_capture_with_a_known_calibration_keeps_it_and_refuses_a_bad_file(tmp_path):
+    from importlib import resources
+
+    import numpy as np
+    import roma
+
+    from holocap.camera import load_qualisys_calibration
+
+    videos = embedded_sample_videos()[:2]
+    calibration = Path(str(resources.files("holocap") / "data" / "samples" / "pose2sim_demo" / "Calib.qca.txt"))
+    out = tmp_path / "calibrated"
+    result = CliRunner().invoke(app, ["capture", *map(str, videos), "--stop", "4", "--iterations", "2",
+                                      "--calibration", str(calibration), "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    capture, known = Capture.load(out), load_qualisys_calibration(calibration).select(["cam01", "cam02"])
+    # Moved into the capture's world (y up, floor at 0), the two cameras keep the calibration's relative pose.
+    relative = capture.cameras.R[1].double() @ capture.cameras.R[0].double().T
+    assert float(roma.rotmat_geodesic_distance(relative, known.R[1] @ known.R[0].T)) < 1e-4
+    np.testing.assert_allclose(capture.cameras.K.double().numpy(), known.K.numpy(), rtol=1e-5)
+    bad = tmp_path / "rig.yaml"
+    bad.write_text("cameras: []\n")
+    refused = CliRunner().invoke(app, ["capture", *map(str, videos), "--calibration", str(bad), "-o", str(out)])
+    assert refused.exit_code == 1 and "rig.yaml" in refused.output and "Traceback" not in refused.output

@@ -68,8 +68,8 @@ class CaptureOptions:
     intrinsics: (C, 3, 3) known camera matrices, one per input view, instead of the field-of-view
         prior (``holocap.camera.default_intrinsics``); they are then kept fixed.
     cameras: a known calibration (intrinsics, distortion and extrinsics;
-        ``holocap.camera.load_calibration``), one camera per view: matched by name when its names
-        are the views' names, otherwise taken in the views' order. The
+        ``holocap.camera.load_calibration``): the cameras named as the views, or else one camera
+        per view in the views' order. The
         rig is then kept as it is (no rig initialisation, self-calibration or camera refinement);
         the body shape is still fitted, at the calibration's scale.
     initialise_from_detector: start from IK on the detector's 3D pose (False: the neutral pose
@@ -283,11 +283,12 @@ def fit_observations(model: HumanModel, observations: Observations, image_sizes:
     if options.cameras is not None:
         if options.intrinsics is not None:
             raise CaptureError("give either known intrinsics or a known calibration (cameras), not both")
-        if len(options.cameras) != len(observations.camera_names):
-            raise CaptureError(f"the calibration has {len(options.cameras)} camera(s) "
-                               f"({', '.join(options.cameras.names)}) for {len(observations.camera_names)} view(s)")
-        if sorted(options.cameras.names) == sorted(observations.camera_names):
+        if set(observations.camera_names) <= set(options.cameras.names):
             options = replace(options, cameras=options.cameras.select(list(observations.camera_names)))
+        elif len(options.cameras) != len(observations.camera_names):
+            raise CaptureError(f"the calibration's cameras ({', '.join(options.cameras.names)}) are not named as "
+                               f"the views ({', '.join(observations.camera_names)}), and there are "
+                               f"{len(options.cameras)} for {len(observations.camera_names)} view(s)")
     if options.window is not None and not 0 <= options.overlap < options.window:
         raise CaptureError(f"window overlap must be in [0, window): got overlap {options.overlap} "
                            f"for a window of {options.window} frames")
