@@ -21,8 +21,9 @@ def test_capture_of_the_embedded_sample_writes_the_capture_folder(tmp_path, monk
     capture = Capture.load(out)
     assert capture.params.num_frames == 6 and capture.cameras.names == ["cam01", "cam02"]
     summary = json.loads((out / "summary.json").read_text())
-    stages = {"observe", "initialise", "calibrate", "placement", "body", "refine", "world", "total"}
-    assert set(summary["timings_s"]) >= stages  # two views: the self-calibrated rig is kept in stage 3
+    stages = {"observe", "initialise", "calibrate", "place on triangulation", "body", "refine", "world", "total"}
+    # Two views: placed on the triangulated body (no placement stage); the self-calibrated rig is kept in stage 3.
+    assert set(summary["timings_s"]) >= stages and "placement" not in summary["timings_s"]
     assert (out / "observations.npz").exists() and (out / "cameras.json").exists()
     assert (out / "export" / "capture.glb").stat().st_size > 1_000_000  # the animated, skinned mesh
     # A re-run of the same command reuses the finished fit; other options fit again.

@@ -21,8 +21,8 @@ import torch
 
 from holocap.camera import (Cameras, default_intrinsics, load_cameras_json, refine_rig, save_cameras_json,
                             triangulate_tracks)
-from holocap.fit.initialise import (body_poses_in_view, placement_from_view_poses, placement_on_points,
-                                    pose_from_3d_points, rig_from_view_poses)
+from holocap.fit.initialise import (PointPlacement, body_poses_in_view, placement_from_view_poses,
+                                    placement_on_points, pose_from_3d_points, rig_from_view_poses)
 from holocap.fit.solver import (BODY_VARIABLES, PLACEMENT_VARIABLES, FitWeights, Prior, SequenceFit, Stage,
                                StageReport, default_stages)
 from holocap.fit.mirror import relabel_swapped_readings
@@ -517,16 +517,23 @@ class _SpanProblem:
         # the body model (stage 3) pulls it towards the embedding's errors — on the Pose2Sim demo
         # it took the largest rotation error from 1.5° to 2.4° (docs/BENCHMARKS.md).
         rig_settled = fixed or (calibration is not None and "skipped" not in calibration)
+        placed_on_points = False
         if count > 1 and options.initialise_from_detector:
             self._tell("place on triangulation")
             stage_start = time.perf_counter()
-            initial = self._placed_on_triangulation(observations, cameras, initial)
+            placement = self._placed_on_triangulation(observations, cameras, initial)
+            initial = placement.params
+            # Placed on the triangulated body, most frames need no placement stage: on the Pose2Sim
+            # demo skipping it changed the body MPJPE by 0.5 mm and saved 4-7 s (docs/BENCHMARKS.md).
+            placed_on_points = placement.placed.mean() >= 0.5
             self._time("place on triangulation", stage_start)
         weights = replace(options.weights, temporal=options.weights.temporal / frame_gap ** 2)
         fit = SequenceFit(self.model, self.landmark_sets, observations, cameras, initial, self.priors,
                           weights, reference_camera=reference)
         reports: list[StageReport] = []
         for stage in default_stages(count, options.iterations) if options.optimise else []:
+            if placed_on_points and stage.name == "placement":
+                continue
             if rig_settled and stage.name == "cameras":
                 stage = Stage("refine", PLACEMENT_VARIABLES + BODY_VARIABLES, stage.iterations)
             if options.height is not None or fixed_shape:
@@ -541,7 +548,7 @@ class _SpanProblem:
         return _SpanFit(params, cameras if rig_settled else fit.cameras(), reports, calibration, offsets_accepted)
 
     def _placed_on_triangulation(self, observations: Observations, cameras: Cameras,
-                                 initial: HumanParams) -> HumanParams:
+                                 initial: HumanParams) -> PointPlacement:
         """The start moved onto the body landmarks triangulated from every view (``placement_on_points``).
 
         The reference view's PnP and 3D reading alone can be wrong by metres in frames where the
@@ -563,7 +570,7 @@ class _SpanProblem:
                                         accepted.reshape(frames, landmarks), pose_prior, self.options.iterations)
         logger.info("placed %d of %d frames on triangulated landmarks, %d re-posed", placement.placed.sum(), frames,
                     placement.reposed.sum())
-        return placement.params
+        return placement
 
     def _offsets_agree(self, observations: Observations, check: _OffsetCheck, cameras: Cameras) -> bool:
         """Whether the rig fits the detections better shifted by the offsets (in whole frames) than not.
