@@ -30,12 +30,11 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 os.environ.setdefault("HOLOCAP_CACHE_DIR", str(REPO / ".cache"))
 
-from holocap.camera import load_qualisys_calibration, umeyama  # noqa: E402
+from holocap.camera import load_qualisys_calibration, triangulate_tracks, umeyama  # noqa: E402
 from holocap.fit.capture import Capture, CaptureOptions, capture_inputs  # noqa: E402
 from holocap.fit.solver import FitWeights  # noqa: E402
 from holocap.model import HumanModel, packaged_landmark_set  # noqa: E402
 from holocap.observe import Observations  # noqa: E402
-from holocap.observe.embedding import triangulate_robust  # noqa: E402
 
 SAMPLE = Path(str(resources.files("holocap") / "data" / "samples" / "pose2sim_demo"))
 
@@ -61,7 +60,11 @@ def body_error(model, capture: Capture, observations: Observations, reference_ca
     cameras = reference_cameras.select([reference_cameras.names.index(name) for name in capture.cameras.names])
     pixels = observations.mean[:, order][:, :, rows]
     visible = observations.visible[:, order][:, :, rows]
-    points = np.stack([triangulate_robust(pixels[f], visible[f], cameras)[0] for f in range(len(pixels))])
+    frames, count, landmarks = visible.shape
+    # Views must agree within 10 px (4σ of 2.5 px): the triangulation of the detections themselves.
+    points, _, _ = triangulate_tracks(cameras, np.swapaxes(pixels, 1, 2).reshape(-1, count, 2),
+                                      np.swapaxes(visible, 1, 2).reshape(-1, count), np.full((frames * landmarks, count), 2.5))
+    points = points.reshape(frames, landmarks, 3)
     with torch.no_grad():
         fitted = model(capture.params, landmark_sets=[body], vertices=False).landmarks["mediapipe_body"]
     fitted = fitted.double().numpy()

@@ -24,10 +24,10 @@ import cv2
 import numpy as np
 import torch
 
-from holocap.camera import Cameras
+from holocap.camera import Cameras, triangulate_tracks
 from holocap.observe import MediaPipeHolistic, calibration_report, fit_sigma_model
 from holocap.observe.detector import FrameDetection
-from holocap.observe.embedding import embed_landmarks, triangulate_robust
+from holocap.observe.embedding import embed_landmarks
 from holocap.observe.mediapipe_holistic import swap_sides
 from holocap.observe.sigma import packaged_sigma_model
 
@@ -139,12 +139,12 @@ def main() -> None:
         for s in group:
             s, flipped = side_corrected(s)
             flips += flipped
-            weight = 1.0 / np.maximum(np.nan_to_num(sigma_guess(s["confidence"], s["region_scale"]), nan=1.0), 1e-3)
-            # Views must agree to within 8 % of the landmark's region size (at least 4 px).
+            # Views must agree to within 8 % of the landmark's region size (at least 4 px): σ is a
+            # quarter of that, as triangulate_tracks accepts views within 4σ.
             tolerance = np.maximum(4.0, 0.08 * np.nan_to_num(s["region_scale"], nan=0.0)[:, sigma_guess.set_index])
-            p, kept = triangulate_robust(s["mean"], s["visible"], s["cameras"], weight, tolerance)
+            p, accepted, _ = triangulate_tracks(s["cameras"], s["mean"].swapaxes(0, 1), s["visible"].T, tolerance.T / 4)
             points.append(p)
-            valid.append(np.isfinite(p).all(-1) & (kept.sum(0) >= 2))
+            valid.append(accepted)
         return np.stack(points), np.stack(valid)
 
     fit_points, fit_valid = targets(fit)

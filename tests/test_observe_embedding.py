@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from holocap.camera import Cameras, default_intrinsics
-from holocap.observe.embedding import embed_landmarks, triangulate
+from holocap.camera import Cameras, default_intrinsics, triangulate_tracks
+from holocap.observe.embedding import embed_landmarks
 
 
 def ring_cameras(count=4, radius=3.0, height=0.2, size=(720, 1280)) -> Cameras:
@@ -41,8 +41,9 @@ def test_triangulation_recovers_points_and_ignores_unseen_views():
     visible[0, :10] = False
     pixels[0, :10] = 1e6                      # garbage where not seen must not matter
     visible[1:, 10] = False                   # seen once: unknown
-    estimate, views = triangulate(pixels + rng.normal(0, 0.3, pixels.shape), visible, cameras)
-    assert views[10] == 1 and np.isnan(estimate[10]).all()
+    noisy = (pixels + rng.normal(0, 0.3, pixels.shape)).swapaxes(0, 1)
+    estimate, accepted, used = triangulate_tracks(cameras, noisy, visible.T, np.ones((50, 4)), np.inf)
+    assert not accepted[10] and np.isnan(estimate[10]).all() and used[:10, 0].sum() == 0
     good = np.arange(50) != 10
     assert np.abs(estimate[good] - points[good]).max() < 0.01
 
@@ -70,7 +71,7 @@ def test_embedding_finds_known_mesh_points_through_noisy_multiview_detections(bo
     for s in range(samples):
         pixels = cameras.project(torch.as_tensor(truth[s])[None].expand(4, -1, -1)).pixels.numpy()
         pixels += rng.normal(0, 0.5, pixels.shape)
-        targets[s], _ = triangulate(pixels, np.ones((4, 6), bool), cameras)
+        targets[s], _, _ = triangulate_tracks(cameras, pixels.swapaxes(0, 1), np.ones((6, 4), bool), np.ones((6, 4)))
     valid[0, 0] = False
     targets[0, 0] = 99.0                      # an invalid sample must not pull the fit
     landmark_set, residual = embed_landmarks("test", [f"p{i}" for i in range(6)], bodies, targets, valid)
@@ -123,8 +124,6 @@ def test_embed_detector_runs_the_whole_chain_with_a_detector_that_sees_the_truth
 
 
 def test_robust_triangulation_drops_an_outlier_view_and_rejects_inconsistent_points():
-    from holocap.observe.embedding import triangulate_robust
-
     rng = np.random.default_rng(4)
     cameras = ring_cameras()
     points = rng.uniform(-0.5, 0.5, (20, 3))
@@ -134,7 +133,8 @@ def test_robust_triangulation_drops_an_outlier_view_and_rejects_inconsistent_poi
     visible = np.ones((4, 20), bool)
     visible[2:, 19] = False                                 # the last point: two views only...
     pixels[1, 19] += 100.0                                  # ...that disagree
-    estimate, kept = triangulate_robust(pixels, visible, cameras, tolerance=5.0)
-    assert not kept[2, :5].any() and kept[:, 5:19].all()
+    # σ 1.25 px: views must agree within 4σ = 5 px.
+    estimate, accepted, kept = triangulate_tracks(cameras, pixels.swapaxes(0, 1), visible.T, np.full((20, 4), 1.25))
+    assert not kept[:5, 2].any() and kept[5:19].all() and not accepted[19]
     assert np.abs(estimate[:19] - points[:19]).max() < 0.01
     assert np.isnan(estimate[19]).all()

@@ -2,8 +2,8 @@
 
 The paper's own mapping method (its mesh → H36M joints), applied to every detector landmark:
 
-1. ``triangulate`` each landmark from the views that saw it (weighted linear DLT on undistorted
-   points, with the known cameras);
+1. triangulate each landmark from the views that saw it (``holocap.camera.triangulate_tracks``:
+   σ-weighted linear DLT on undistorted points, with the known cameras);
 2. ``embed_landmarks`` fits, across all frames (different bodies, poses, expressions), the ≤ 4
    vertex convex combination of the ground-truth mesh that follows the triangulated point
    (``holocap.model.embedding.fit_vertex_combination``), choosing among the vertices nearest to
@@ -14,44 +14,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from holocap.camera import undistort_pixels
+from holocap.camera import triangulate_tracks
 from holocap.model import LandmarkSet
 from holocap.model.embedding import fit_vertex_combination
-
-
-def triangulate(pixels: np.ndarray, visible: np.ndarray, cameras, weights: np.ndarray | None = None,
-                ) -> tuple[np.ndarray, np.ndarray]:
-    """Linear (DLT) triangulation of N points seen by C calibrated cameras.
-
-    Args:
-        pixels: (C, N, 2) pixel positions.
-        visible: (C, N) bool; points seen by fewer than 2 cameras come back NaN.
-        cameras: ``holocap.camera.Cameras`` with C cameras.
-        weights: (C, N) per-observation weights (e.g. 1/σ); default 1.
-    Returns:
-        points (N, 3) world metres, and the count of views used (N,).
-    """
-    K = cameras.K.detach().cpu().numpy().astype(np.float64)
-    dist = cameras.dist.detach().cpu().numpy().astype(np.float64)
-    R = cameras.R.detach().cpu().numpy().astype(np.float64)
-    t = cameras.t.detach().cpu().numpy().astype(np.float64)
-    count, num_points = visible.shape
-    visible = np.asarray(visible, bool) & np.isfinite(pixels).all(-1)
-    weights = np.ones((count, num_points)) if weights is None else np.nan_to_num(np.asarray(weights, np.float64))
-    weights = np.where(visible, weights, 0.0)
-    rows = np.zeros((num_points, 2 * count, 4))
-    for c in range(count):
-        normal = undistort_pixels(np.nan_to_num(pixels[c]), K[c], dist[c])
-        P = np.concatenate([R[c], t[c][:, None]], axis=1)       # (3, 4)
-        rows[:, 2 * c] = weights[c][:, None] * (normal[:, :1] * P[2] - P[0])
-        rows[:, 2 * c + 1] = weights[c][:, None] * (normal[:, 1:] * P[2] - P[1])
-    _, _, vt = np.linalg.svd(rows)
-    homogeneous = vt[:, -1]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        points = homogeneous[:, :3] / homogeneous[:, 3:]
-    views = visible.sum(0)
-    points[views < 2] = np.nan
-    return points, views
 
 
 def embed_landmarks(name: str, labels, vertices: np.ndarray, targets: np.ndarray, valid: np.ndarray,
@@ -121,7 +86,11 @@ def embed_detector(detector, samples, sigma_model=None, min_views: int = 2, cand
             pixels = np.stack([d.mean for d in detections])
             visible = np.stack([d.visible for d in detections])
             sigma = np.stack([sigma_model(d.confidence, d.region_scale) for d in detections])
-            points, views = triangulate(pixels, visible, cameras, 1.0 / np.maximum(np.nan_to_num(sigma, nan=1.0), 1e-3))
+            # Every view kept (no outlier rejection): the embedding fit is robust across frames itself.
+            points, _, used = triangulate_tracks(cameras, pixels.swapaxes(0, 1), visible.T,
+                                                 np.maximum(np.nan_to_num(sigma, nan=1.0), 1e-3).T,
+                                                 max_normalised_error=np.inf)
+            views = used.sum(1)
             all_vertices.append(np.asarray(vertices, np.float64))
             all_targets.append(points)
             all_valid.append(views >= min_views)
@@ -136,45 +105,3 @@ def embed_detector(detector, samples, sigma_model=None, min_views: int = 2, cand
         sets[name], residuals[name] = embed_landmarks(name, labels, vertices, targets[:, part], valid[:, part],
                                                       candidates=candidates)
     return sets, residuals
-
-
-def triangulate_robust(pixels: np.ndarray, visible: np.ndarray, cameras, weights: np.ndarray | None = None,
-                       tolerance: np.ndarray | float = 10.0, rounds: int = 2) -> tuple[np.ndarray, np.ndarray]:
-    """``triangulate``, then drop the worst view of each point while its reprojection error exceeds
-    ``tolerance`` (pixels; scalar or (C, N)) and ≥ 3 views remain; points whose remaining views
-    still disagree by more than ``tolerance`` come back NaN.
-
-    Returns:
-        points (N, 3), and the (C, N) bool mask of the views kept.
-    """
-    import torch
-
-    visible = np.asarray(visible, bool) & np.isfinite(pixels).all(-1)
-    tolerance = np.broadcast_to(np.asarray(tolerance, np.float64), visible.shape)
-    count = visible.shape[0]
-    kept = visible.copy()
-    points = np.full((visible.shape[1], 3), np.nan)
-    for _ in range(rounds + 1):
-        points, views = triangulate(pixels, kept, cameras, weights)
-        good = np.isfinite(points).all(-1)
-        projected = np.full(pixels.shape, np.nan)
-        if good.any():
-            projected[:, good] = cameras.project(
-                torch.as_tensor(points[good], dtype=cameras.K.dtype)[None].expand(count, -1, -1)).pixels.numpy()
-        error = np.where(kept, np.linalg.norm(projected - pixels, axis=-1), -np.inf)
-        excess = np.nan_to_num(error / tolerance, nan=np.inf, neginf=-np.inf)
-        worst = np.argmax(excess, axis=0)
-        bad = (excess[worst, np.arange(len(worst))] > 1.0) & (views >= 3)
-        if not bad.any():
-            break
-        kept[worst[bad], np.nonzero(bad)[0]] = False
-    points, views = triangulate(pixels, kept, cameras, weights)
-    good = np.isfinite(points).all(-1)
-    if good.any():
-        projected = cameras.project(
-            torch.as_tensor(points[good], dtype=cameras.K.dtype)[None].expand(count, -1, -1)).pixels.numpy()
-        error = np.where(kept[:, good], np.linalg.norm(projected - pixels[:, good], axis=-1), 0.0)
-        inconsistent = (error > tolerance[:, good]).any(0)
-        index = np.nonzero(good)[0][inconsistent]
-        points[index] = np.nan
-    return points, kept
