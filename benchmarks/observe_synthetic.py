@@ -1,7 +1,7 @@
 """MediaPipe Holistic on synthetic renders with exact ground truth: landmark embedding on the mesh,
 pixel accuracy by visibility, and σ calibration.
 
-    .venv/bin/python benchmarks/observe_synthetic.py DATASET [--make N_SCENES] [--res 384] [--write]
+    .venv/bin/python benchmarks/observe_synthetic.py DATASET [--make N_SCENES] [--res 384] [--write] [--write-sigma]
 
 DATASET is a holocap.synth dataset (``--make N`` renders N one-frame, 4-view portrait scenes into it
 first, resumably: seed 0, Cycles 8 samples, no occluders or distractors, 40 % head-and-shoulders
@@ -11,7 +11,9 @@ from the views that saw it, then ``embed_landmarks`` over frames; and the σ mod
 **test**: ground-truth 2D landmarks are the embedded points of the true mesh, projected with the
 exact cameras; a landmark counts as occluded when the mesh vertex with the largest weight is not
 visible in that view. ``--write`` refits the embedding on every frame and ships it as
-src/holocap/data/landmarks/mediapipe_*.npz (the σ model is reported, not shipped, here).
+src/holocap/data/landmarks/mediapipe_*.npz; ``--write-sigma`` refits the σ model on every frame and
+ships it as src/holocap/data/observe/sigma_mediapipe_holistic.npz (replacing the demo-calibrated one
+of ``benchmarks/observe_sigma_calibration.py``).
 """
 
 from __future__ import annotations
@@ -115,6 +117,7 @@ def main() -> None:
     parser.add_argument("--make", type=int, default=0, help="render this many scenes first (holocap.synth)")
     parser.add_argument("--res", type=int, default=384)
     parser.add_argument("--write", action="store_true")
+    parser.add_argument("--write-sigma", action="store_true")
     args = parser.parse_args()
     if args.make:
         from holocap.synth.dataset import generate
@@ -127,8 +130,11 @@ def main() -> None:
     samples = detect_all(args.dataset, detector)
     if len(samples) < 4:
         raise SystemExit(f"{args.dataset}: only {len(samples)} rendered frames; need at least 4")
-    fit = [s for i, s in enumerate(samples) if i % 2 == 0]
-    test = [s for i, s in enumerate(samples) if i % 2 == 1]
+    # Even scenes fit, odd scenes test: the frames of one sequence are near-identical, so they must
+    # not be split between the two sides.
+    scenes = sorted({s["name"].split("/")[0] for s in samples})
+    fit = [s for s in samples if scenes.index(s["name"].split("/")[0]) % 2 == 0]
+    test = [s for s in samples if scenes.index(s["name"].split("/")[0]) % 2 == 1]
     sigma_guess = packaged_sigma_model(detector.name, detector.landmark_sets)
 
     flips = 0
@@ -196,6 +202,15 @@ def main() -> None:
     results["sigma_shipped_before_on_test"] = calibration_report(sigma_guess, confidence(test), scale(test),
                                                                  test_error, detected(test))
     print(json.dumps(results, indent=1))
+    if args.write_sigma:  # the shipped σ model uses every frame (fit and test), as the embedding does
+        every = fit + test  # in the order of the errors below
+        shipped_sigma = fit_sigma_model(detector.landmark_sets, confidence(every), scale(every),
+                                        np.concatenate([fit_error, test_error]), detected(every),
+                                        source=f"synthetic renders ({args.dataset.name}, {len(every)} frames x "
+                                               "4 views), benchmarks/observe_synthetic.py --write-sigma")
+        target = ROOT / "src" / "holocap" / "data" / "observe" / "sigma_mediapipe_holistic.npz"
+        shipped_sigma.save(target)
+        print(f"wrote {target.relative_to(ROOT)}")
     if args.write:  # the shipped embedding uses every frame (fit and test)
         all_points, all_valid = targets(samples)
         all_vertices = np.stack([s["vertices"] for s in samples])
