@@ -127,8 +127,11 @@ def swapped_readings(observations: Observations, landmark_sets: list[LandmarkSet
     Within a view, switches of reading show as impossible jumps of the detector's 3D pose
     (``reading_switches``), which leaves one unknown per view: whether its first reading is right.
     The reference view's is taken as right; for every other view, the answer whose relabelled 2D
-    landmarks one epipolar geometry with the reference explains better wins (``epipolar_inliers``).
-    Views without a 3D pose keep the detector's reading.
+    landmarks the epipolar geometries with all the other views explain better, pooled
+    (``epipolar_inliers`` summed over the views), wins. Against the reference alone, the evidence
+    was too weak: on a synthetic jog it turned a correctly read side view round (inliers 561 vs
+    481), where the other two views disagreed (475 vs 479, 478 vs 567). Views without a 3D pose
+    keep the detector's reading.
     """
     frames, count, _ = observations.shape
     swapped = np.zeros((frames, count), dtype=bool)
@@ -148,13 +151,16 @@ def swapped_readings(observations: Observations, landmark_sets: list[LandmarkSet
         pixels[reading], visible[reading] = pixels[reading][:, permutation], visible[reading][:, permutation]
         return pixels[:, used], visible[:, used]
 
-    reference_pixels, reference_visible = relabelled(reference, swapped[:, reference])
     for camera in range(count):
         if camera == reference:
             continue
-        support = [epipolar_inliers(reference_pixels, reference_visible, *relabelled(camera, reading),
-                                    K[reference], K[camera])
-                   for reading in (swapped[:, camera], ~swapped[:, camera])]
+        support = np.zeros(2)
+        for other in range(count):
+            if other != camera:
+                other_pixels, other_visible = relabelled(other, swapped[:, other])
+                support += [epipolar_inliers(other_pixels, other_visible, *relabelled(camera, reading),
+                                             K[other], K[camera])
+                            for reading in (swapped[:, camera], ~swapped[:, camera])]
         if support[1] > MIN_SUPPORT_RATIO * max(support[0], 1):
             swapped[:, camera] = ~swapped[:, camera]
     return swapped
