@@ -21,10 +21,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from holocap.camera import load_qualisys_calibration
+from holocap.camera import load_qualisys_calibration, triangulate_tracks
 from holocap.io import open_source
 from holocap.observe import MediaPipeHolistic, observe
-from holocap.observe.embedding import triangulate
 
 DEMO = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "pose2sim_demo"
 NAMES = ["cam01", "cam02", "cam03", "cam04"]
@@ -34,13 +33,14 @@ def leave_one_out(observations, cameras) -> np.ndarray:
     """(F, C, L, 2) detection − projection of the point triangulated from the other views (NaN if unknown)."""
     frames, count, landmarks = observations.shape
     error = np.full((frames, count, landmarks, 2), np.nan)
-    weights = np.where(observations.visible, 1.0 / np.maximum(observations.sigma, 1e-3), 0.0)
+    sigma = np.maximum(np.nan_to_num(observations.sigma, nan=1.0), 1e-3)
     for c in range(count):
         others = [o for o in range(count) if o != c]
         sub = cameras.select(others)
         for f in range(frames):
-            points, views = triangulate(observations.mean[f, others], observations.visible[f, others], sub,
-                                        weights[f, others])
+            # σ-weighted DLT from every other view (no outlier rejection: this measures the detections).
+            points, _, _ = triangulate_tracks(sub, observations.mean[f, others].swapaxes(0, 1),
+                                              observations.visible[f, others].T, sigma[f, others].T, np.inf)
             good = np.isfinite(points).all(-1) & observations.visible[f, c]
             if not good.any():
                 continue

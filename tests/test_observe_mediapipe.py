@@ -31,8 +31,7 @@ def test_labels_match_the_sets():
 def test_demo_frames_are_detected_and_consistent_across_views(tmp_path):
     videos = shared_path("data", "pose2sim_demo", "videos")
     calibration = shared_path("data", "pose2sim_demo", "Calib.qca.txt")
-    from holocap.camera import load_qualisys_calibration
-    from holocap.observe.embedding import triangulate
+    from holocap.camera import load_qualisys_calibration, triangulate_tracks
 
     names = ["cam01", "cam02", "cam03", "cam04"]
     observations, report = observe([videos / f"{n}.mp4" for n in names], MediaPipeHolistic(), stop=3,
@@ -47,8 +46,9 @@ def test_demo_frames_are_detected_and_consistent_across_views(tmp_path):
     core = [11, 12, 23, 24, 13, 14, 25, 26]    # shoulders, hips, elbows, knees
     pixels = observations.mean[frame][:, core]
     seen = observations.visible[frame][:, core]
-    points, views = triangulate(pixels, seen, cameras)
-    assert (views >= 3).all()
+    # Every view kept (no outlier rejection): the test is whether the views agree.
+    points, _, used = triangulate_tracks(cameras, pixels.swapaxes(0, 1), seen.T, np.ones(seen.T.shape), np.inf)
+    assert (used.sum(1) >= 3).all()
     projected = cameras.project(torch.as_tensor(points)[None].expand(4, -1, -1)).pixels.numpy()
     error = np.linalg.norm(projected - pixels, axis=-1)[seen]
     assert np.median(error) < 25.0, error   # ~1 % of the 1920 px frame height
