@@ -69,9 +69,9 @@ class CaptureOptions:
         prior (``holocap.camera.default_intrinsics``); they are then kept fixed.
     cameras: a known calibration (intrinsics, distortion and extrinsics;
         ``holocap.camera.load_calibration``): the cameras named as the views, or else one camera
-        per view in the views' order. The
-        rig is then kept as it is (no rig initialisation, self-calibration or camera refinement);
-        the body shape is still fitted, at the calibration's scale.
+        per view in the views' order. The rig is then kept as it is (no rig initialisation,
+        self-calibration or camera refinement); the body shape is still fitted, at the
+        calibration's scale.
     initialise_from_detector: start from IK on the detector's 3D pose (False: the neutral pose
         facing the reference camera — the paper's "no DNN init" ablation).
     optimise: run the staged L-BFGS (False: keep the initialisation — the "no optimisation" ablation).
@@ -558,13 +558,9 @@ class _SpanProblem:
         """
         body = self.landmark_sets[0]
         rows = observations.set_slice(body.name)
-        frames, count, landmarks = observations.shape[0], observations.shape[1], rows.stop - rows.start
-
-        def tracks(array: np.ndarray) -> np.ndarray:  # (F, C, L, ...) → (F·L, C, ...)
-            return np.swapaxes(array[:, :, rows], 1, 2).reshape(frames * landmarks, count, *array.shape[3:])
-
-        points, accepted, _ = triangulate_tracks(cameras, tracks(observations.mean), tracks(observations.visible),
-                                                 tracks(observations.sigma))
+        frames, landmarks = observations.shape[0], rows.stop - rows.start
+        points, accepted, _ = triangulate_tracks(cameras, *(_as_tracks(array[:, :, rows]) for array in (
+            observations.mean, observations.visible, observations.sigma)))
         pose_prior = {"pose": self.priors["pose"]} if "pose" in self.priors else None
         placement = placement_on_points(self.model, body, initial, points.reshape(frames, landmarks, 3),
                                         accepted.reshape(frames, landmarks), pose_prior, self.options.iterations)
@@ -705,6 +701,12 @@ def _quality_in_chunks(span: _SpanProblem, observations: Observations, cameras: 
     return np.concatenate(errors), np.concatenate(confidence)
 
 
+def _as_tracks(array: np.ndarray) -> np.ndarray:
+    """(F, C, L, ...) per-view arrays → (F·L, C, ...): one track per landmark and frame."""
+    frames, count, landmarks = array.shape[:3]
+    return np.swapaxes(array, 1, 2).reshape(frames * landmarks, count, *array.shape[3:])
+
+
 def _self_calibrate(observations: Observations, cameras: Cameras, reference: int,
                     max_points: int = 3000) -> tuple[Cameras, dict]:
     """The rig's extrinsics refined by bundle adjustment of every landmark seen in two or more views at once.
@@ -714,14 +716,9 @@ def _self_calibrate(observations: Observations, cameras: Cameras, reference: int
     detections' own optimum puts them 7–13% off on the Pose2Sim demo even from the true calibration
     (benchmarks/calibration_bound.py).
     """
-    frames, count, landmarks = observations.shape
-
-    def tracks(array: np.ndarray) -> np.ndarray:  # (F, C, L, ...) → (F·L, C, ...): one track per landmark and frame
-        return np.swapaxes(array, 1, 2).reshape(frames * landmarks, count, *array.shape[3:])
-
     try:
-        result = refine_rig(cameras, tracks(observations.mean), tracks(observations.visible),
-                            tracks(observations.sigma), reference=reference, refine_focal=False,
+        result = refine_rig(cameras, _as_tracks(observations.mean), _as_tracks(observations.visible),
+                            _as_tracks(observations.sigma), reference=reference, refine_focal=False,
                             max_points=max_points)
     except ValueError as error:  # too few landmarks seen twice: keep the PnP rig
         logger.warning("self-calibration skipped: %s", error)
