@@ -562,8 +562,11 @@ class _SpanProblem:
         points, accepted, _ = triangulate_tracks(cameras, *(_as_tracks(array[:, :, rows]) for array in (
             observations.mean, observations.visible, observations.sigma)))
         pose_prior = {"pose": self.priors["pose"]} if "pose" in self.priors else None
+        # Half the iterations re-pose as well from the monocular IK's start: on the Pose2Sim demo (every
+        # frame re-posed) body MPJPE 61.05 vs 60.96 mm in 1.6 instead of 3.2 s; synthetic 4-view
+        # PA-MPJPE 65.3 vs 66.6 mm (docs/BENCHMARKS.md).
         placement = placement_on_points(self.model, body, initial, points.reshape(frames, landmarks, 3),
-                                        accepted.reshape(frames, landmarks), pose_prior, self.options.iterations)
+                                        accepted.reshape(frames, landmarks), pose_prior, self.options.iterations // 2)
         logger.info("placed %d of %d frames on triangulated landmarks, %d re-posed", placement.placed.sum(), frames,
                     placement.reposed.sum())
         return placement
