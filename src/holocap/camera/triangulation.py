@@ -48,7 +48,8 @@ def triangulate_tracks(cameras: Cameras, pixels: np.ndarray, visible: np.ndarray
     reproject within ``max_normalised_error`` σ of (their inliers; ties: the smallest error) wins,
     and the track is re-triangulated from its inliers. A wrong detection in one view thus drops
     out instead of pulling the point, as it would in a plain least-squares triangulation. A track
-    is accepted with two or more inlier views, all with the point in front of them.
+    is accepted with two or more inlier views, all with the point in front of them. With an
+    infinite bound every view that sees a track is used (a plain σ-weighted DLT, no pairs tried).
 
     Args:
         pixels: (N, C, 2) detections (pixels, with the lens distortion); visible: (N, C) bool;
@@ -73,23 +74,23 @@ def triangulate_tracks(cameras: Cameras, pixels: np.ndarray, visible: np.ndarray
         error = np.linalg.norm(projected[..., :2] / np.maximum(depth, MIN_DEPTH_M)[..., None] - ideal[rows], axis=-1)
         return np.where(depth > MIN_DEPTH_M, error / safe_sigma[rows], np.inf)
 
-    best_inliers = np.zeros(seen.shape, bool)
+    best_inliers = seen.copy() if np.isinf(max_normalised_error) else np.zeros(seen.shape, bool)
     best_score = np.full(len(pixels), -np.inf)
-    for a in range(count):
-        for b in range(a + 1, count):
-            rows = np.flatnonzero(seen[:, a] & seen[:, b])
-            if len(rows) == 0:
-                continue
-            weights = np.zeros((len(rows), count))
-            weights[:, [a, b]] = 1.0 / safe_sigma[rows][:, [a, b]]
-            error = normalised_errors(triangulate(P, ideal[rows], weights), rows)
-            inliers = seen[rows] & (error <= max_normalised_error)
-            # More inliers first; among equals, the smaller mean inlier error.
-            mean_error = np.where(inliers, error, 0.0).sum(1) / np.maximum(inliers.sum(1), 1)
-            score = inliers.sum(1) - mean_error / (max_normalised_error + 1.0)
-            better = score > best_score[rows]
-            best_score[rows[better]] = score[better]
-            best_inliers[rows[better]] = inliers[better]
+    pairs = [] if np.isinf(max_normalised_error) else [(a, b) for a in range(count) for b in range(a + 1, count)]
+    for a, b in pairs:  # consensus: each pair of views proposes a point
+        rows = np.flatnonzero(seen[:, a] & seen[:, b])
+        if len(rows) == 0:
+            continue
+        weights = np.zeros((len(rows), count))
+        weights[:, [a, b]] = 1.0 / safe_sigma[rows][:, [a, b]]
+        error = normalised_errors(triangulate(P, ideal[rows], weights), rows)
+        inliers = seen[rows] & (error <= max_normalised_error)
+        # More inliers first; among equals, the smaller mean inlier error.
+        mean_error = np.where(inliers, error, 0.0).sum(1) / np.maximum(inliers.sum(1), 1)
+        score = inliers.sum(1) - mean_error / (max_normalised_error + 1.0)
+        better = score > best_score[rows]
+        best_score[rows[better]] = score[better]
+        best_inliers[rows[better]] = inliers[better]
     points = np.full((len(pixels), 3), np.nan)
     rows = np.flatnonzero(best_inliers.sum(1) >= 2)
     if len(rows):
