@@ -3,7 +3,7 @@
     .venv/bin/holocap synth --out out/synth_capture --scenes 2 --views 4 --frames 12 --res 384 \\
         --samples 4 --seed 20260101
     .venv/bin/python benchmarks/capture_synthetic.py out/synth_capture [--iterations 30] [--ablations] [--json F]
-        [--views 4,1] [--variants NAMES] [--temporal W]
+        [--views 4,1] [--variants NAMES]
 
 For every scene of a ``holocap synth`` dataset (the full benchmark set of
 ``benchmarks/synthetic/make_benchmark_set.py`` works too), MediaPipe Holistic observes each
@@ -128,13 +128,10 @@ def rig_rotation_error(estimated, true, reference: str) -> float:
     return float(np.degrees(roma.rotmat_geodesic_distance(found, expected).max()))
 
 
-def variants(observations, cameras, chosen: list[int], iterations: int, priors: dict, ablations: bool,
-             temporal: float | None = None):
-    """(name, observations, options, priors) per run: the full method (``temporal``: its temporal weight,
-    None: the default), and with ``ablations`` the paper's ablations plus the diagnostics."""
+def variants(observations, cameras, chosen: list[int], iterations: int, priors: dict, ablations: bool):
+    """(name, observations, options, priors) per run: the full method, and with ``ablations`` the paper's
+    ablations plus the diagnostics."""
     full = CaptureOptions(iterations=iterations, estimate_time_offsets=False)
-    if temporal is not None:
-        full = replace(full, weights=replace(full.weights, temporal=temporal))
     yield "full", observations, full, priors
     if not ablations:
         return
@@ -160,7 +157,6 @@ def main() -> None:
                         help="also run the ablations (with all views and with one view)")
     parser.add_argument("--json", type=Path, default=None, help="write every run's figures here")
     parser.add_argument("--views", type=str, default=None, help="view counts to run, e.g. 4,1 (default: all)")
-    parser.add_argument("--temporal", type=float, default=None, help="temporal weight of the full method")
     parser.add_argument("--variants", type=str, default=None,
                         help="comma-separated variant names to run (default: full, and the ablations with --ablations)")
     arguments = parser.parse_args()
@@ -189,8 +185,7 @@ def main() -> None:
                 sizes = cameras.image_size.numpy()[chosen]
                 for name, observed, options, used_priors in variants(
                         subset, cameras, chosen, arguments.iterations, priors,
-                        (arguments.ablations and count in (len(names), 1)) or arguments.variants is not None,
-                        arguments.temporal):
+                        (arguments.ablations and count in (len(names), 1)) or arguments.variants is not None):
                     if arguments.variants is not None and name not in arguments.variants.split(","):
                         continue
                     try:
