@@ -19,8 +19,8 @@ import numpy as np
 import roma
 import torch
 
-from holocap.camera import (Cameras, default_intrinsics, load_cameras_json, refine_rig, save_cameras_json,
-                            triangulate_tracks)
+from holocap.camera import (Cameras, default_intrinsics, load_cameras_json, refine_rig, rig_from_tracks,
+                            save_cameras_json, triangulate_tracks)
 from holocap.fit.initialise import (PointPlacement, body_poses_in_view, placement_from_view_poses,
                                     placement_on_points, pose_from_3d_points, rig_from_view_poses)
 from holocap.fit.solver import (BODY_VARIABLES, PLACEMENT_VARIABLES, FitWeights, Prior, SequenceFit, Stage,
@@ -318,7 +318,10 @@ def fit_observations(model: HumanModel, observations: Observations, image_sizes:
         K = torch.stack([default_intrinsics(int(w), int(h)) for w, h in image_sizes])
     swapped = np.zeros(observations.visible.shape[:2], dtype=bool)
     if options.relabel_swaps:
+        _tell(progress, "left/right relabelling")
+        stage_start = time.perf_counter()
         observations, swapped = relabel_swapped_readings(observations, landmark_sets, K.numpy(), reference)
+        timings["left/right relabelling"] = time.perf_counter() - stage_start
     for camera in np.flatnonzero(swapped.any(axis=0)):
         message = (f"camera '{names[camera]}': the detector swapped the subject's left and right in "
                    f"{int(swapped[:, camera].sum())} frame(s) (seen from behind?); relabelled")
@@ -480,7 +483,8 @@ class _SpanProblem:
             output = self.model(body_frame, landmark_sets=self.landmark_sets, vertices=False)
         body_points = torch.cat([output.landmarks[s.name] for s in self.landmark_sets], dim=1).double().numpy()
         views_to_place = range(count) if cameras is None else [reference]
-        views = {c: body_poses_in_view(body_points, observations.mean[:, c], observations.visible[:, c], K[c].numpy(),
+        rig_visible = _rig_visible(observations)
+        views = {c: body_poses_in_view(body_points, observations.mean[:, c], rig_visible[:, c], K[c].numpy(),
                                        None if cameras is None else cameras.dist[c].numpy()) for c in views_to_place}
         if not views[reference].ok.any():
             raise CaptureError(f"the body could not be placed in the reference view '{names[reference]}'")
@@ -510,7 +514,9 @@ class _SpanProblem:
         if not fixed and options.self_calibrate and count > 1:
             self._tell("calibrate")
             stage_start = time.perf_counter()
-            cameras, calibration = _self_calibrate(observations, cameras, reference)
+            depth = float(np.median(views[reference].t[views[reference].ok, 2]))
+            starts = {"body PnP": cameras, "essential matrices": _epipolar_rig(observations, cameras, reference, depth)}
+            cameras, calibration = _self_calibrate_best(observations, starts, reference)
             self._time("calibrate", stage_start)
 
         # A rig settled by the bundle adjustment of the detections is kept: refining it again through
@@ -710,9 +716,23 @@ def _as_tracks(array: np.ndarray) -> np.ndarray:
     return np.swapaxes(array, 1, 2).reshape(frames * landmarks, count, *array.shape[3:])
 
 
+def _rig_visible(observations: Observations) -> np.ndarray:
+    """(F, C, L) visibility of the landmarks that build the rig (PnP, bundle adjustment): all but the
+    face mesh's. Why: its 478 points outnumber the body's and hands' 75 six to one wherever a face
+    is found, and they span a head — a small, nearly flat cluster that pins a camera's pose far less
+    than the whole body does. On a synthetic sequence with faces seen, the rig built with them was
+    84–128° off, without them 6–10° (docs/BENCHMARKS.md, "Initial rig")."""
+    visible = observations.visible.copy()
+    for name, _ in observations.landmark_sets:
+        if "face" in name:
+            visible[:, :, observations.set_slice(name)] = False
+    return visible
+
+
 def _self_calibrate(observations: Observations, cameras: Cameras, reference: int,
                     max_points: int = 3000) -> tuple[Cameras, dict]:
-    """The rig's extrinsics refined by bundle adjustment of every landmark seen in two or more views at once.
+    """The rig's extrinsics refined by bundle adjustment of the body and hand landmarks seen in two or more
+    views at once (``_rig_visible``).
 
     Focal lengths stay as they are (the field-of-view prior or known intrinsics): refining them too
     from MediaPipe's detections made captures worse (docs/BENCHMARKS.md, "Self-calibration"): the
@@ -720,7 +740,7 @@ def _self_calibrate(observations: Observations, cameras: Cameras, reference: int
     (benchmarks/calibration_bound.py).
     """
     try:
-        result = refine_rig(cameras, _as_tracks(observations.mean), _as_tracks(observations.visible),
+        result = refine_rig(cameras, _as_tracks(observations.mean), _as_tracks(_rig_visible(observations)),
                             _as_tracks(observations.sigma), reference=reference, refine_focal=False,
                             max_points=max_points)
     except ValueError as error:  # too few landmarks seen twice: keep the PnP rig
@@ -729,6 +749,30 @@ def _self_calibrate(observations: Observations, cameras: Cameras, reference: int
     return result.cameras, {"cost_before": result.cost_before, "cost_after": result.cost_after,
                             "points": result.points, "detections": result.detections,
                             "evaluations": result.evaluations}
+
+
+def _epipolar_rig(observations: Observations, cameras: Cameras, reference: int, depth: float) -> Cameras:
+    """The rig from each view's essential matrix with the reference view (``rig_from_tracks``), the
+    body ``depth`` metres from the reference camera; intrinsics and names from ``cameras``."""
+    R, t, _ = rig_from_tracks(_as_tracks(observations.mean), _as_tracks(_rig_visible(observations)),
+                              cameras.K.double().numpy(), reference, depth)
+    return replace(cameras, R=torch.as_tensor(R, dtype=cameras.R.dtype), t=torch.as_tensor(t, dtype=cameras.t.dtype))
+
+
+def _self_calibrate_best(observations: Observations, starts: dict[str, Cameras],
+                         reference: int) -> tuple[Cameras, dict]:
+    """Of several initial rigs, the one whose bundle adjustment (``_self_calibrate``) ends at the
+    lowest cost. Why several: the adjustment is local, and neither start is always near the
+    truth — PnP of the initialised body inherits the body's errors, an essential matrix the
+    detector's left/right confusions (docs/BENCHMARKS.md, "Initial rig")."""
+    results = {name: _self_calibrate(observations, start, reference) for name, start in starts.items()}
+    finished = {name: result for name, result in results.items() if "skipped" not in result[1]}
+    if not finished:
+        return next(iter(results.values()))
+    best = min(finished, key=lambda name: finished[name][1]["cost_after"])
+    cameras, report = finished[best]
+    return cameras, {**report, "start": best,
+                     "cost_after_by_start": {name: result[1]["cost_after"] for name, result in finished.items()}}
 
 
 def _tell(progress, stage: str) -> None:

@@ -99,7 +99,8 @@ class ViewPoses:
 
 
 def body_poses_in_view(body_points: np.ndarray, pixels: np.ndarray, visible: np.ndarray, K: np.ndarray,
-                       dist: np.ndarray | None = None, reprojection_error_px: float = 8.0) -> ViewPoses:
+                       dist: np.ndarray | None = None, inlier_fraction: float = 0.015,
+                       min_inlier_px: float = 4.0) -> ViewPoses:
     """PnP of the posed model against one view's detections, frame by frame.
 
     Args:
@@ -107,6 +108,11 @@ def body_poses_in_view(body_points: np.ndarray, pixels: np.ndarray, visible: np.
             translation zero), metres.
         pixels: (F, L, 2) detections; visible: (F, L) bool.
         K: (3, 3); dist: (4,) or None.
+        inlier_fraction: RANSAC's inlier threshold as a fraction of the diagonal of the frame's
+            detections' bounding box, at least ``min_inlier_px``. Why relative: the start's pose
+            is centimetres off, so a fixed threshold is too strict for a person filling a
+            1920-pixel frame (8 px kept too few inliers for RANSAC to stop before its 1000
+            iterations: 30 ms a frame and view on the Pose2Sim demo) and too loose for a small one.
     """
     frames = body_points.shape[0]
     rotations = np.tile(np.eye(3), (frames, 1, 1))
@@ -116,9 +122,10 @@ def body_poses_in_view(body_points: np.ndarray, pixels: np.ndarray, visible: np.
         seen = visible[frame]
         if seen.sum() < MIN_PNP_LANDMARKS:
             continue
+        extent = np.linalg.norm(np.ptp(pixels[frame, seen], axis=0))
         try:
             result = solve_pnp(body_points[frame, seen], pixels[frame, seen], K, dist,
-                               reprojection_error_px=reprojection_error_px)
+                               reprojection_error_px=max(inlier_fraction * extent, min_inlier_px))
         except PnPError as error:
             logger.debug("frame %d: no PnP pose (%s)", frame, error)
             continue

@@ -15,12 +15,11 @@ from __future__ import annotations
 import re
 from dataclasses import replace
 
-import cv2
 import numpy as np
 import roma
 import torch
 
-from holocap.camera import undistort_pixels
+from holocap.camera import essential_matrix
 from holocap.model.landmarks import LandmarkSet
 from holocap.observe import Observations
 
@@ -29,7 +28,6 @@ SWITCH_DEGREES = 90.0
 # The other answer must explain this many times more correspondences to replace the detector's.
 MIN_SUPPORT_RATIO = 1.1
 MIN_WORLD_POINTS = 6
-MIN_CORRESPONDENCES = 16
 _SIDE = re.compile(r"(left|right)")
 
 
@@ -85,13 +83,8 @@ def epipolar_inliers(reference_pixels: np.ndarray, reference_visible: np.ndarray
         reference_pixels, pixels: (F, L, 2); reference_visible, visible: (F, L); K: (3, 3) each.
     """
     both = reference_visible & visible & np.isfinite(reference_pixels).all(-1) & np.isfinite(pixels).all(-1)
-    if both.sum() < MIN_CORRESPONDENCES:
-        return 0
-    first, second = undistort_pixels(reference_pixels[both], K_reference), undistort_pixels(pixels[both], K)
-    focal = 0.5 * (K_reference[0, 0] + K[0, 0])
-    _, inliers = cv2.findEssentialMat(first, second, focal=1.0, pp=(0.0, 0.0), method=cv2.RANSAC, prob=0.999,
-                                      threshold=threshold_px / focal)
-    return 0 if inliers is None else int(inliers.sum())
+    return int(essential_matrix(reference_pixels[both], pixels[both], K_reference, K, threshold_px=threshold_px)
+               .inliers.sum())
 
 
 def reading_switches(world_pose: np.ndarray, labels: list[str]) -> np.ndarray:
