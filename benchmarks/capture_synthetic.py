@@ -23,8 +23,9 @@ truth, in mm:
 
 ``--ablations`` adds, with all views and with one view, the paper's ablations (no DNN init, no
 optimisation, uniform σ, no pose prior, no temporal term), holocap's own (no left/right
-relabelling, no self-calibration of the rig) and two diagnostics: the true intrinsics (how much
-the field-of-view prior costs) and, with several views, the true cameras (the body's own error).
+relabelling, no self-calibration of the rig, no detector 3D term) and two diagnostics: the true
+intrinsics (how much the field-of-view prior costs) and, with several views, the true cameras
+(the body's own error).
 """
 
 from __future__ import annotations
@@ -147,6 +148,9 @@ def variants(observations, cameras, chosen: list[int], iterations: int, priors: 
     yield "uniform sigma", replace(observations, sigma=uniform.astype(observations.sigma.dtype)), full, priors
     yield "no pose prior", observations, full, {k: v for k, v in priors.items() if k != "pose"}
     yield "no temporal term", observations, replace(full, weights=replace(full.weights, temporal=0.0)), priors
+    if len(chosen) == 1:  # the term is used with one view only
+        without = replace(full, weights=replace(full.weights, detector_pose=0.0))
+        yield "no detector 3D term", observations, without, priors
 
 
 def main() -> None:

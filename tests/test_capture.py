@@ -11,6 +11,7 @@ import torch
 
 from holocap.camera import umeyama
 from holocap.fit.capture import Capture, CaptureError, CaptureOptions, fit_observations, window_spans
+from holocap.fit.solver import FitWeights
 from holocap.model.body_joints import body_joint_set
 from holocap.model.sampling import random_params
 from holocap.observe import Observations
@@ -203,3 +204,33 @@ def test_time_offsets_are_applied_only_where_the_geometry_agrees(model, generato
     with pytest.warns(UserWarning, match="disagree with the cameras' geometry"):
         capture = fit_observations(model, observations, sizes, landmark_sets=sets, options=options)
     assert set(capture.summary["time_offsets_s"].values()) == {0.0}
+
+
+def test_the_detector_3d_pose_holds_the_articulation_of_a_single_view_only(model, generator):
+    # 4 px of detection noise: one view lets the fit bend the limbs along its rays to follow it,
+    # the detector's (here exact) 3D pose holds them.
+    observations, cameras, truth, sets = synthetic_capture_problem(model, generator, frames=3, noise_px=4.0)
+    sizes = cameras.image_size.numpy()
+    joints = body_joint_set()
+    with torch.no_grad():
+        expected = model(truth, landmark_sets=[joints], vertices=False).landmarks["body_joints"].double()
+
+    def single_view(weight: float):
+        options = CaptureOptions(iterations=15, estimate_time_offsets=False, weights=FitWeights(detector_pose=weight))
+        capture = fit_observations(model, observations.select_cameras([0]), sizes[:1], landmark_sets=sets,
+                                   options=options)
+        with torch.no_grad():
+            estimate = model(capture.params, landmark_sets=[joints], vertices=False).landmarks["body_joints"].double()
+        errors = []
+        for found, true in zip(estimate, expected):
+            scale, rotation, translation = umeyama(found, true)
+            errors.append(float((scale * found @ rotation.T + translation - true).norm(dim=-1).mean()))
+        return capture, float(np.mean(errors))
+
+    held, held_error = single_view(1.0e3)
+    free, free_error = single_view(0.0)
+    assert all("detector_pose" in stage["terms"] for stage in held.summary["stages"])
+    assert held_error < 0.9 * free_error, (held_error, free_error)  # measured 7.4 vs 8.7 mm
+    multi = fit_observations(model, observations, sizes, landmark_sets=sets,
+                             options=CaptureOptions(iterations=15, estimate_time_offsets=False))
+    assert all("detector_pose" not in stage["terms"] for stage in multi.summary["stages"])

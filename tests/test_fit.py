@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from holocap.camera import Cameras, default_intrinsics
-from holocap.fit.energies import landmark_energy, landmark_spread, temporal_energy
+from holocap.fit.energies import detector_pose_energy, landmark_energy, landmark_spread, temporal_energy
 from holocap.fit.solver import FitWeights, SequenceFit, Stage, default_stages
 from holocap.model import LandmarkSet
 from holocap.model.body_joints import body_joint_set
@@ -159,3 +159,28 @@ def test_the_size_relative_temporal_energy_cannot_be_lowered_by_shrinking_the_bo
     assert temporal_energy(shrunk, reference) == pytest.approx(temporal_energy(points, reference).item())
     assert temporal_energy(points, reference) == pytest.approx(temporal_energy(points).item())  # at the start
     assert temporal_energy(points[:1], reference) == 0
+
+
+def test_the_detector_pose_energy_sees_articulation_only():
+    import roma
+
+    generator = torch.Generator().manual_seed(1)
+    points = torch.randn(3, 12, 3, dtype=torch.float64, generator=generator)
+    # Two views' targets: the same pose turned, moved and scaled differently (camera axes, wrong size).
+    turns = roma.random_rotmat(2, dtype=torch.float64)
+    targets = torch.stack([0.8 * points @ turns[0].T + 1.0, 1.3 * points @ turns[1].T - 2.0], dim=1)
+    weights = torch.ones(3, 2, 12, dtype=torch.float64)
+    assert detector_pose_energy(points, targets, weights) == pytest.approx(0.0, abs=1e-12)
+    bent = points.clone()
+    bent[:, :3] += 0.3  # three points move: the articulation changes
+    energy = detector_pose_energy(bent, targets, weights)
+    assert energy > 0.01
+    # Shrinking, turning or moving the model changes nothing: it is aligned onto the targets.
+    moved = 0.5 * bent @ roma.random_rotmat(dtype=torch.float64).T + 3.0
+    assert detector_pose_energy(moved, targets, weights) == pytest.approx(energy.item())
+    # A view with fewer than 4 weighted points in a frame is skipped; the energy is differentiable.
+    weights[0, 0, 3:] = 0.0
+    bent.requires_grad_(True)
+    partial = detector_pose_energy(bent, targets, weights)
+    partial.backward()
+    assert partial < energy and torch.isfinite(bent.grad).all()

@@ -208,6 +208,20 @@ def _world_pose_targets(observations: Observations, landmark_sets: list[Landmark
     raise CaptureError("the observations' 3D world pose names no landmark of the model's sets")
 
 
+def _detector_pose_targets(observations: Observations, landmark_sets: list[LandmarkSet]):
+    """Every view's 3D world pose as targets of the fit's ``detector_pose`` term: indices (P,) of its
+    points in the concatenated landmark sets, targets (F, C, P, 3) and weights (F, C, P); None
+    without a world pose."""
+    if observations.world_pose is None:
+        return None
+    per_view = [_world_pose_targets(observations, landmark_sets, c) for c in range(observations.shape[1])]
+    world_set = per_view[0][0]
+    parent = next(s for s in landmark_sets if set(world_set.labels) <= set(s.labels))
+    offset = observations.set_slice(parent.name).start
+    indices = torch.as_tensor([offset + parent.index(label) for label in world_set.labels])
+    return indices, torch.stack([v[1] for v in per_view], dim=1), torch.stack([v[2] for v in per_view], dim=1)
+
+
 def _initial_params(model, observations, landmark_sets, reference, options, body_shape, priors) -> HumanParams:
     """Pose and proportions by IK from the reference view's 3D pose (neutral when there is none).
 
@@ -534,8 +548,12 @@ class _SpanProblem:
             placed_on_points = placement.placed.mean() >= 0.5
             self._time("place on triangulation", stage_start)
         weights = replace(options.weights, temporal=options.weights.temporal / frame_gap ** 2)
+        # The detector's 3D pose holds the articulation only where one view leaves depth free: with
+        # several, the views fix it better than the detector does (Pose2Sim demo, body MPJPE 61.4 mm
+        # without the term, 70.6 mm with it; docs/BENCHMARKS.md).
+        detector_pose = _detector_pose_targets(observations, self.landmark_sets) if count == 1 else None
         fit = SequenceFit(self.model, self.landmark_sets, observations, cameras, initial, self.priors,
-                          weights, reference_camera=reference)
+                          weights, reference_camera=reference, detector_pose=detector_pose)
         reports: list[StageReport] = []
         for stage in default_stages(count, options.iterations) if options.optimise else []:
             if placed_on_points and stage.name == "placement":

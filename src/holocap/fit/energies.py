@@ -7,6 +7,7 @@ pose live in ``holocap.prior``; the fitter takes them as callables.
 
 from __future__ import annotations
 
+import roma
 import torch
 
 from holocap.camera.projection import project_points
@@ -76,3 +77,36 @@ def temporal_energy(points: torch.Tensor, reference_spread: torch.Tensor | float
 def camera_drift_energy(centers: torch.Tensor, initial_centers: torch.Tensor) -> torch.Tensor:
     """E_cam = ‖Q − Q_init‖²: camera centres (C, 3) held near their initial positions."""
     return ((centers - initial_centers) ** 2).sum()
+
+
+def detector_pose_energy(points: torch.Tensor, targets: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """E_3d = Σ_{f,c,l} w_fcl ‖s R p_fl + T − q_fcl‖²: the body's articulation held near the detector's
+    own 3D pose of each view, after the best similarity (s, R, T) per frame and view.
+
+    Why: a single view leaves each limb's depth free, and the reprojection term alone lets the fit
+    bend limbs along the rays to follow the detections' errors (on synthetic renders, one view's
+    optimisation made the body worse than its detector-based start; docs/BENCHMARKS.md). The
+    similarity makes the term blind to where the body is, how it is turned and how large it is —
+    all of which the detector's metric-free, camera-relative 3D pose gets wrong — so it constrains
+    the articulation alone. The model's points are aligned onto the targets, not the reverse, so
+    the residual is in the detector's metres and shrinking the body cannot lower it.
+
+    Args:
+        points: (F, L, 3) model points matching the targets.
+        targets: (F, C, L, 3) each view's detected 3D pose (any axes, metres).
+        weights: (F, C, L) ≥ 0; frames and views with fewer than 4 weighted points are skipped.
+    Returns:
+        () energy (m²).
+    """
+    frames, count, landmarks, _ = targets.shape
+    source = points[:, None].expand(frames, count, landmarks, 3).reshape(-1, landmarks, 3)
+    target = targets.reshape(-1, landmarks, 3).to(points.dtype)
+    weight = weights.reshape(-1, landmarks).to(points.dtype)
+    usable = (weight > 0).sum(-1) >= 4
+    if not usable.any():
+        return points.new_zeros(())
+    source, target, weight = source[usable], target[usable], weight[usable]
+    rotation, translation, scale = roma.rigid_points_registration(source, target, weights=weight + 1e-9,
+                                                                  compute_scaling=True)
+    aligned = scale[:, None, None] * source @ rotation.transpose(-1, -2) + translation[:, None]
+    return (weight * ((aligned - target) ** 2).sum(-1)).sum()

@@ -26,7 +26,8 @@ import roma
 import torch
 
 from holocap.camera import Cameras
-from holocap.fit.energies import camera_drift_energy, landmark_energy, landmark_spread, temporal_energy
+from holocap.fit.energies import (camera_drift_energy, detector_pose_energy, landmark_energy, landmark_spread,
+                                  temporal_energy)
 from holocap.model import HumanModel, HumanParams, LandmarkSet
 from holocap.model.human_model import NUM_PHENOTYPES
 from holocap.observe import Observations
@@ -51,6 +52,9 @@ class FitWeights:
     # body MPJPE 138 / 85 / 86 / 96 / 117 mm at 0 / 100 / 300 / 1000 / 3000, cameras alike.
     temporal: float = 3.0e2
     camera_drift: float = 1.0e2  # per m² of camera-centre motion
+    # Per m² of articulation away from the detector's 3D pose (``detector_pose_energy``; single-view
+    # captures). Synthetic 1-view PA-MPJPE 90.0 / 85.3 / 84.7 mm at 0 / 1000 / 3000 (docs/BENCHMARKS.md).
+    detector_pose: float = 1.0e3
     priors: dict[str, float] = field(default_factory=lambda: {"pose": 1.0, "shape": 1.0, "expression": 1.0})
     robust_scale: float | None = 3.0  # Cauchy scale on σ-normalised residuals; None for plain least squares
 
@@ -166,11 +170,15 @@ class SequenceFit(ParamsOptimizer):
         initial: initial parameters (F frames).
         priors: named prior energies (keys of ``FitWeights.priors``).
         reference_camera: the view whose extrinsics stay fixed (it fixes the world's gauge).
+        detector_pose: optional (indices (P,) into the concatenated landmarks, targets (F, C, P, 3),
+            weights (F, C, P)): each view's detected 3D pose of those landmarks, for the
+            ``detector_pose`` term.
     """
 
     def __init__(self, model: HumanModel, landmark_sets: Sequence[LandmarkSet], observations: Observations,
                  cameras: Cameras, initial: HumanParams, priors: dict[str, Prior] | None = None,
-                 weights: FitWeights | None = None, reference_camera: int = 0) -> None:
+                 weights: FitWeights | None = None, reference_camera: int = 0,
+                 detector_pose: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None) -> None:
         self.landmark_sets = list(landmark_sets)
         for landmark_set, (name, count) in zip(self.landmark_sets, observations.landmark_sets, strict=True):
             if len(landmark_set) != count:
@@ -183,6 +191,7 @@ class SequenceFit(ParamsOptimizer):
         self.sigma = torch.as_tensor(observations.sigma, dtype=dtype)
         self.visible = torch.as_tensor(observations.visible)
         self.reference_camera = reference_camera
+        self.detector_pose = detector_pose
         self.base_cameras = cameras.to(dtype=dtype)
         self.initial_centers = self.base_cameras.centers.detach().clone()
         count = len(cameras)
@@ -227,6 +236,10 @@ class SequenceFit(ParamsOptimizer):
             "camera_drift": self.weights.camera_drift * camera_drift_energy(-(R.transpose(1, 2) @ t[..., None])[..., 0],
                                                                               self.initial_centers),
         }
+        if self.detector_pose is not None and self.weights.detector_pose > 0:
+            indices, targets, target_weights = self.detector_pose
+            terms["detector_pose"] = self.weights.detector_pose * detector_pose_energy(points[:, indices], targets,
+                                                                                         target_weights)
         terms.update(self.prior_terms(params))
         return sum(terms.values()), terms
 
