@@ -1,6 +1,7 @@
 """How well can the Pose2Sim demo's detections calibrate its cameras at all?
 
     .venv/bin/python benchmarks/calibration_bound.py [--observations out/pose2sim/observations.npz]
+        [--sets mediapipe_body,mediapipe_left_hand,...]
 
 Starts ``holocap.camera.refine_rig`` (the capture's bundle adjustment of the detections) at the
 true Qualisys calibration — lens distortion included, so the detections are undistorted with the
@@ -9,7 +10,9 @@ detections were unbiased, it would stay at the truth; how far it moves, and whet
 lower cost than the truth's, bounds what any calibration that minimises the detections'
 reprojection error can reach on this clip. Errors as in ``capture_pose2sim.py`` (similarity
 alignment of the camera centres). The observations are those ``capture_pose2sim.py`` (or
-``holocap capture`` of the embedded sample) wrote; their time offsets are not applied.
+``holocap capture`` of the embedded sample) wrote; their time offsets are not applied. ``--sets``
+keeps only those landmark sets' detections (default: all), to see whether some landmarks are
+less biased than others.
 """
 
 from __future__ import annotations
@@ -32,8 +35,18 @@ from holocap.observe import Observations  # noqa: E402
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--observations", type=Path, default=REPO / "out" / "pose2sim" / "observations.npz")
+    parser.add_argument("--sets", type=str, default=None, help="comma-separated landmark sets to use (default: all)")
     arguments = parser.parse_args()
     observations = Observations.load(arguments.observations)
+    visible = observations.visible.copy()
+    if arguments.sets is not None:
+        kept = arguments.sets.split(",")
+        names = [name for name, _ in observations.landmark_sets]
+        if unknown := sorted(set(kept) - set(names)):
+            parser.error(f"unknown landmark sets {unknown}; the observations have {names}")
+        for name in names:
+            if name not in kept:
+                visible[:, :, observations.set_slice(name)] = False
     truth = load_qualisys_calibration(SAMPLE / "Calib.qca.txt")
     truth = type(truth)(list(observations.camera_names), truth.K, truth.dist, truth.R, truth.t, truth.image_size,
                         truth.time_offset)  # the calibration's cameras are cam01..cam04 in this order
@@ -44,7 +57,7 @@ def main() -> None:
 
     results = {}
     for name, refine_focal in (("extrinsics", False), ("extrinsics and focal lengths", True)):
-        result = refine_rig(truth, tracks(observations.mean), tracks(observations.visible), tracks(observations.sigma),
+        result = refine_rig(truth, tracks(observations.mean), tracks(visible), tracks(observations.sigma),
                             reference=0, refine_focal=refine_focal, max_evaluations=200)
         errors = camera_errors(result.cameras, truth)
         results[name] = {"cost_at_truth": result.cost_before, "cost_converged": result.cost_after,

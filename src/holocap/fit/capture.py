@@ -42,6 +42,8 @@ FILE_VERSION = 1
 # A camera that sees fewer visible landmarks than this over the whole sequence is dropped.
 MIN_LANDMARKS_PER_CAMERA = 50
 SOLE_POINTS_PER_FOOT = 6
+# Tracks of each bundle adjustment that compares the rig's starts (``_self_calibrate_best``).
+START_TRIAL_TRACKS = 1000
 # Tracks of each of the two bundle adjustments that check estimated time offsets (a third of the
 # self-calibration's: the check compares costs, it does not keep the rig).
 OFFSET_CHECK_TRACKS = 1000
@@ -780,17 +782,19 @@ def _epipolar_rig(observations: Observations, cameras: Cameras, reference: int, 
 def _self_calibrate_best(observations: Observations, starts: dict[str, Cameras],
                          reference: int) -> tuple[Cameras, dict]:
     """Of several initial rigs, the one whose bundle adjustment (``_self_calibrate``) ends at the
-    lowest cost. Why several: the adjustment is local, and neither start is always near the
-    truth — PnP of the initialised body inherits the body's errors, an essential matrix the
-    detector's left/right confusions (docs/BENCHMARKS.md, "Initial rig")."""
-    results = {name: _self_calibrate(observations, start, reference) for name, start in starts.items()}
-    finished = {name: result for name, result in results.items() if "skipped" not in result[1]}
+    lowest cost, refined on the full track set. Why several: the adjustment is local, and neither
+    start is always near the truth — PnP of the initialised body inherits the body's errors, an
+    essential matrix the detector's left/right confusions (docs/BENCHMARKS.md, "Initial rig").
+    The starts are compared on a third of the tracks, which costs less than adjusting each fully."""
+    trials = {name: _self_calibrate(observations, start, reference, max_points=START_TRIAL_TRACKS)
+              for name, start in starts.items()}
+    finished = {name: trial for name, trial in trials.items() if "skipped" not in trial[1]}
     if not finished:
-        return next(iter(results.values()))
+        return next(iter(trials.values()))
     best = min(finished, key=lambda name: finished[name][1]["cost_after"])
-    cameras, report = finished[best]
+    cameras, report = _self_calibrate(observations, finished[best][0], reference)
     return cameras, {**report, "start": best,
-                     "cost_after_by_start": {name: result[1]["cost_after"] for name, result in finished.items()}}
+                     "trial_cost_by_start": {name: trial[1]["cost_after"] for name, trial in finished.items()}}
 
 
 def _tell(progress, stage: str) -> None:

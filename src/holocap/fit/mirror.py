@@ -76,12 +76,21 @@ def _relative_rotations(source: np.ndarray, target: np.ndarray) -> tuple[torch.T
 
 
 def epipolar_inliers(reference_pixels: np.ndarray, reference_visible: np.ndarray, pixels: np.ndarray,
-                     visible: np.ndarray, K_reference: np.ndarray, K: np.ndarray, threshold_px: float = 8.0) -> int:
-    """Correspondences, pooled over frames, that one essential matrix explains (RANSAC inliers).
+                     visible: np.ndarray, K_reference: np.ndarray, K: np.ndarray, threshold_px: float = 8.0,
+                     max_pairs: int = 2500) -> int:
+    """Correspondences, pooled over frames, that one essential matrix explains (its inliers).
+
+    Long sequences use every k-th frame, k the smallest that leaves at most ``max_pairs`` frame ×
+    landmark slots: the cost of the robust estimate stays bounded, and since k depends only on the
+    array shapes, both readings of a view are compared on the same frames.
 
     Args:
         reference_pixels, pixels: (F, L, 2); reference_visible, visible: (F, L); K: (3, 3) each.
     """
+    frames, landmarks = visible.shape
+    step = max(1, -(-frames * landmarks // max_pairs))
+    reference_pixels, reference_visible = reference_pixels[::step], reference_visible[::step]
+    pixels, visible = pixels[::step], visible[::step]
     both = reference_visible & visible & np.isfinite(reference_pixels).all(-1) & np.isfinite(pixels).all(-1)
     return int(essential_matrix(reference_pixels[both], pixels[both], K_reference, K, threshold_px=threshold_px)
                .inliers.sum())
