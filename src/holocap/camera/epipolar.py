@@ -4,7 +4,8 @@ A person's landmarks seen at the same instant by two cameras are correspondences
 scene (the rig does not move), pooled over every frame: thousands of them for a short clip. An
 essential matrix from them gives a camera's rotation relative to another with no body model in
 the loop, so it does not inherit the model's errors as a pose from PnP of the initialised body
-does (on a synthetic crouch those rigs were 40–90° off; docs/BENCHMARKS.md).
+does. Neither start is reliable alone on MediaPipe's detections of the synthetic renders (both
+were tens of degrees off there; docs/BENCHMARKS.md, "Initial rig"), so the capture adjusts both.
 """
 
 from __future__ import annotations

@@ -740,8 +740,8 @@ def _rig_visible(observations: Observations) -> np.ndarray:
     """(F, C, L) visibility of the landmarks that build the rig (PnP, bundle adjustment): all but the
     face mesh's. Why: its 478 points outnumber the body's and hands' 75 six to one wherever a face
     is found, and they span a head — a small, nearly flat cluster that pins a camera's pose far less
-    than the whole body does. On a synthetic sequence with faces seen, the rig built with them was
-    84–128° off, without them 6–10° (docs/BENCHMARKS.md, "Initial rig")."""
+    than the whole body does. On a synthetic sequence with faces seen, the capture's rig was 108°
+    off with them and 36° without (docs/BENCHMARKS.md, "Initial rig")."""
     visible = observations.visible.copy()
     for name, _ in observations.landmark_sets:
         if "face" in name:

@@ -87,8 +87,8 @@ def detector_pose_energy(points: torch.Tensor, targets: torch.Tensor, weights: t
     bend limbs along the rays to follow the detections' errors (on synthetic renders, one view's
     optimisation made the body worse than its detector-based start; docs/BENCHMARKS.md). The
     similarity makes the term blind to where the body is, how it is turned and how large it is —
-    all of which the detector's metric-free, camera-relative 3D pose gets wrong — so it constrains
-    the articulation alone. The model's points are aligned onto the targets, not the reverse, so
+    which the detector's hip-centred, roughly metric 3D pose does not know or gets wrong — so it
+    constrains the articulation alone. The model's points are aligned onto the targets, not the reverse, so
     the residual is in the detector's metres and shrinking the body cannot lower it.
 
     Args:
