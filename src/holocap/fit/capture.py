@@ -44,6 +44,8 @@ MIN_LANDMARKS_PER_CAMERA = 50
 SOLE_POINTS_PER_FOOT = 6
 # Tracks of each bundle adjustment that compares the rig's starts (``_self_calibrate_best``).
 START_TRIAL_TRACKS = 1000
+# Relative cost margin by which a later rig start must beat the earlier ones.
+START_MARGIN = 0.01
 # Tracks of each of the two bundle adjustments that check estimated time offsets (a third of the
 # self-calibration's: the check compares costs, it does not keep the rig).
 OFFSET_CHECK_TRACKS = 1000
@@ -791,7 +793,13 @@ def _self_calibrate_best(observations: Observations, starts: dict[str, Cameras],
     finished = {name: trial for name, trial in trials.items() if "skipped" not in trial[1]}
     if not finished:
         return next(iter(trials.values()))
-    best = min(finished, key=lambda name: finished[name][1]["cost_after"])
+    # A later start must end clearly lower to win: starts that reach the same minimum (the demo's do,
+    # to 1e-12) differ in the gauge they keep, the mean baseline, so a tie must not hand the world's
+    # scale to whichever rounding favours (fitted height 1.50 vs 1.58 m on the demo).
+    best = next(iter(finished))
+    for name, (_, report) in finished.items():
+        if report["cost_after"] < (1.0 - START_MARGIN) * finished[best][1]["cost_after"]:
+            best = name
     cameras, report = _self_calibrate(observations, finished[best][0], reference)
     return cameras, {**report, "start": best,
                      "trial_cost_by_start": {name: trial[1]["cost_after"] for name, trial in finished.items()}}
