@@ -43,8 +43,8 @@ def essential_matrix(first: np.ndarray, second: np.ndarray, K_first: np.ndarray,
         return EssentialMatrix(None, inliers)
     a, b = undistort_pixels(first, K_first, dist_first), undistort_pixels(second, K_second, dist_second)
     focal = 0.5 * (K_first[0, 0] + K_second[0, 0])
-    # USAC rather than plain RANSAC: its local optimisation refits the model to the inliers, which on
-    # noisy tracks takes the rotation error from ~1° to ~0.1° (plain RANSAC keeps a minimal sample's model).
+    # USAC rather than plain RANSAC: its local optimisation refits the model to the inliers, where plain
+    # RANSAC keeps a minimal sample's model (tests/test_epipolar.py: 9° off with RANSAC, < 0.5° with USAC).
     E, mask = cv2.findEssentialMat(a, b, focal=1.0, pp=(0.0, 0.0), method=cv2.USAC_ACCURATE, prob=0.999,
                                    threshold=threshold_px / focal)
     if E is None or mask is None:
