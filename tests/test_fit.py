@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import roma
 import torch
 
 from holocap.camera import Cameras, default_intrinsics
@@ -162,8 +163,6 @@ def test_the_size_relative_temporal_energy_cannot_be_lowered_by_shrinking_the_bo
 
 
 def test_the_detector_pose_energy_sees_articulation_only():
-    import roma
-
     generator = torch.Generator().manual_seed(1)
     points = torch.randn(3, 12, 3, dtype=torch.float64, generator=generator)
     # Two views' targets: the same pose turned, moved and scaled differently (camera axes, wrong size).
