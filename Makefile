@@ -23,8 +23,9 @@ $(NODE_STAMP): package.json package-lock.json
 	npm ci --no-audit --no-fund --loglevel=error
 	touch $(NODE_STAMP)
 
+# The sample's four cameras are one phone model (their calibrated focal lengths agree within 0.5%).
 demo: $(STAMP) $(NODE_STAMP)
-	$(BIN)/holocap capture --out out/demo
+	$(BIN)/holocap capture --out out/demo --same-lens
 
 test: $(STAMP) $(NODE_STAMP)
 	$(BIN)/python -m pytest -q

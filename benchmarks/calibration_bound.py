@@ -5,7 +5,9 @@
 
 Starts ``holocap.camera.refine_rig`` (the capture's bundle adjustment of the detections) at the
 true Qualisys calibration — lens distortion included, so the detections are undistorted with the
-true lens model — and lets it converge, with and without the focal lengths free. If the
+true lens model — and lets it converge: extrinsics only, each focal length free, and one factor on
+all focal lengths (the demo's four cameras are of one model: their true focal lengths agree within
+0.5%). If the
 detections were unbiased, it would stay at the truth; how far it moves, and whether it ends at a
 lower cost than the truth's, bounds what any calibration that minimises the detections'
 reprojection error can reach on this clip. Errors as in ``capture_pose2sim.py`` (similarity
@@ -56,9 +58,12 @@ def main() -> None:
         return np.swapaxes(array, 1, 2).reshape(frames * landmarks, count, *array.shape[3:])
 
     results = {}
-    for name, refine_focal in (("extrinsics", False), ("extrinsics and focal lengths", True)):
+    variants = {"extrinsics": {"refine_focal": False},
+                "extrinsics and focal lengths": {"refine_focal": True},
+                "extrinsics and one focal factor for all cameras": {"refine_focal": True, "shared_focal": True}}
+    for name, focal in variants.items():
         result = refine_rig(truth, tracks(observations.mean), tracks(visible), tracks(observations.sigma),
-                            reference=0, refine_focal=refine_focal, max_evaluations=200)
+                            reference=0, max_evaluations=200, **focal)
         errors = camera_errors(result.cameras, truth)
         results[name] = {"cost_at_truth": result.cost_before, "cost_converged": result.cost_after,
                          "tracks": result.points, "rotation_deg": errors["rotation_deg"],

@@ -1,9 +1,11 @@
 """Real-data benchmark: calibration-free capture of the Pose2Sim demo vs its Qualisys calibration.
 
     .venv/bin/python benchmarks/capture_pose2sim.py [--out out/pose2sim] [--reuse] [--no-time-offsets] [--temporal W]
+        [--same-lens]
 
 Runs ``holocap capture`` on the 4 demo videos without their calibration (``--reuse`` reads an
-existing OUT/ instead), then compares with the Qualisys calibration
+existing OUT/ instead; ``--same-lens`` tells it the four cameras are one model, as they are:
+their focal lengths agree within 0.5%), then compares with the Qualisys calibration
 (``../shared/data/pose2sim_demo/Calib.qca.txt``, or the embedded copy):
 
 * cameras after a similarity alignment of the estimated camera centres onto the true ones:
@@ -82,6 +84,7 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=30)
     parser.add_argument("--no-time-offsets", action="store_true", help="assume synchronised cameras")
     parser.add_argument("--temporal", type=float, default=None, help="FitWeights.temporal (default: the shipped one)")
+    parser.add_argument("--same-lens", action="store_true", help="the four cameras are one model: one field of view")
     arguments = parser.parse_args()
     videos = sorted((SAMPLE / "videos").glob("*.mp4"))
     model = HumanModel()
@@ -89,7 +92,8 @@ def main() -> None:
         weights = FitWeights() if arguments.temporal is None else FitWeights(temporal=arguments.temporal)
         capture_inputs(videos, arguments.out, CaptureOptions(iterations=arguments.iterations,
                                                                  estimate_time_offsets=not arguments.no_time_offsets,
-                                                                 weights=weights), model=model)
+                                                                 weights=weights, same_lens=arguments.same_lens),
+                       model=model)
     capture = Capture.load(arguments.out)
     observations = Observations.load(arguments.out / "observations.npz")
     # The videos are named cam01..cam04; the calibration's cameras are in the same order.

@@ -9,7 +9,7 @@ import pytest
 import roma
 import torch
 
-from holocap.camera import umeyama
+from holocap.camera import default_intrinsics, umeyama
 from holocap.fit.capture import Capture, CaptureError, CaptureOptions, fit_observations, window_spans
 from holocap.fit.solver import FitWeights
 from holocap.model.body_joints import body_joint_set
@@ -103,6 +103,20 @@ def test_known_intrinsics_are_kept_and_the_ablation_switches(model, generator):
                                options=CaptureOptions(optimise=False, initialise_from_detector=False,
                                                       estimate_time_offsets=False))
     assert neutral.params.body_pose.abs().max() == 0.0
+
+
+def test_same_lens_rigs_get_their_common_field_of_view(model, generator):
+    # Three alike lenses, 25% longer than the field-of-view prior assumes.
+    observations, cameras, truth, sets = synthetic_capture_problem(model, generator, frames=4, focal_scale=1.25)
+    sizes = cameras.image_size.numpy()
+    prior = default_intrinsics(*sizes[0])[0, 0]
+    found = {}
+    for same_lens in (False, True):
+        options = CaptureOptions(optimise=False, estimate_time_offsets=False, same_lens=same_lens)
+        capture = fit_observations(model, observations, sizes, landmark_sets=sets, options=options)
+        found[same_lens] = capture.cameras.K[:, 0, 0].double()
+    torch.testing.assert_close(found[False], torch.full((3,), float(prior), dtype=torch.float64))
+    np.testing.assert_allclose(found[True].numpy(), cameras.K[:, 0, 0].numpy(), rtol=0.03)
 
 
 def test_a_known_calibration_is_kept_and_gives_the_metric_body(model, generator):

@@ -57,6 +57,22 @@ def test_refine_rig_recovers_extrinsics_and_focal_lengths(generator):
                                (start.centers[others] - start.centers[1]).norm(dim=-1).mean())
 
 
+def test_refine_rig_shared_focal_scales_every_camera_alike(generator):
+    truth = random_cameras(4, generator, distortion_scale=0.0)
+    pixels, visible, sigma = tracks_of(truth, random_points(600, generator), 0.5, np.random.default_rng(2))
+    start = perturbed(truth, generator, reference=0)
+    K = truth.K.clone()
+    K[:, :2, :2] *= 0.88  # the field of view 12% off, alike for every camera
+    start = Cameras(names=start.names, K=K, dist=start.dist, R=start.R, t=start.t, image_size=start.image_size)
+    refined = refine_rig(start, pixels, visible, sigma, reference=0, shared_focal=True).cameras
+    np.testing.assert_allclose(refined.focal.numpy(), truth.focal.numpy(), rtol=5e-3)
+    # One factor: the ratios between the cameras' focal lengths are the start's, to rounding.
+    np.testing.assert_allclose((refined.focal / start.focal).numpy(), float(refined.focal[0, 0] / start.focal[0, 0]),
+                               rtol=1e-9)
+    found = refined.R @ refined.R[0].T
+    assert np.degrees(float(roma.rotmat_geodesic_distance(found, truth.R @ truth.R[0].T).max())) < 0.1
+
+
 def test_refine_rig_keeps_known_focal_lengths_and_downweights_outliers(generator):
     truth = random_cameras(3, generator, distortion_scale=0.0)
     pixels, visible, sigma = tracks_of(truth, random_points(400, generator), 0.5, np.random.default_rng(1))

@@ -228,6 +228,8 @@ def capture(
     stop: int = typer.Option(None, min=2, help="Use only the first STOP frames of every input."),
     calibration: Path = typer.Option(None, help="A known calibration (cameras.json or Qualisys .qca.txt), "
                                                 "kept as it is; cameras matched to inputs by name, else in order."),
+    same_lens: bool = typer.Option(False, "--same-lens", help="All cameras are one make and model at one zoom: "
+                                                              "their common field of view is estimated too."),
 ) -> None:
     """Capture the person: observe, initialise, calibrate, fit, and write OUT/ (docs/FORMAT.md).
 
@@ -245,7 +247,7 @@ def capture(
         cameras = None if calibration is None else load_calibration(calibration)
         model = HumanModel()
         options = CaptureOptions(iterations=iterations, height=height, window=window, overlap=overlap,
-                                 cameras=cameras)
+                                 cameras=cameras, same_lens=same_lens)
         result = capture_inputs(inputs, out, options, model=model, stop=stop)
         animation = export_capture(out, "glb", model=model)  # what animators open first
     except (InputError, CaptureError, CameraFileError, LandmarkSetError, ExportError) as error:

@@ -5,8 +5,9 @@ the person does, each one is a 3D point seen by those cameras. ``refine_rig`` mo
 camera's extrinsics (but the reference's) and focal length to minimise the σ-normalised,
 robust reprojection error of all such points, each point re-triangulated from the current
 cameras at every evaluation (variable projection: the 3D points are eliminated, which leaves
-7 unknowns per camera instead of thousands of points, and makes the problem small enough for a
-dense Levenberg–Marquardt-like solver with finite differences).
+6 extrinsic unknowns per camera, plus its focal length or one factor shared by all, instead of
+thousands of points, and makes the problem small enough for a dense Levenberg–Marquardt-like
+solver with finite differences).
 
 Why on the raw detections rather than on the body model: the model's landmarks carry the
 embedding's systematic errors (centimetres for the body), while a detection is compared here
@@ -51,7 +52,8 @@ class RigRefinement:
 
 
 def refine_rig(cameras: Cameras, pixels: np.ndarray, visible: np.ndarray, sigma: np.ndarray, reference: int = 0,
-               refine_focal: bool = True, focal_prior_sigma: float = 0.25, robust_scale: float = 3.0,
+               refine_focal: bool = True, shared_focal: bool = False, focal_prior_sigma: float = 0.25,
+               robust_scale: float = 3.0,
                max_points: int = 3000, max_evaluations: int = 60, seed: int = 0) -> RigRefinement:
     """Refine extrinsics and focal lengths of C cameras from N multi-view point tracks.
 
@@ -63,6 +65,9 @@ def refine_rig(cameras: Cameras, pixels: np.ndarray, visible: np.ndarray, sigma:
         sigma: (N, C) standard deviation of each detection (pixels).
         reference: the camera whose pose stays fixed.
         refine_focal: also refine each camera's focal length (aspect ratio and principal point kept).
+        shared_focal: with ``refine_focal``, one factor scales every camera's initial focal length
+            (cameras of one make and model, whose intrinsics are the same): one unknown instead of
+            C, so each camera's bias averages out.
         focal_prior_sigma: standard deviation of log focal around its initial value (0.25: ±25%),
             so a view that barely constrains its focal length keeps the initial one.
         robust_scale: Cauchy scale of the σ-normalised residuals.
@@ -92,21 +97,23 @@ def refine_rig(cameras: Cameras, pixels: np.ndarray, visible: np.ndarray, sigma:
     moving = np.ones(count, bool)
     moving[reference] = False
 
+    focal_unknowns = 0 if not refine_focal else 1 if shared_focal else count
+
     def unpack(x: np.ndarray):
-        x = x.reshape(count, 7)
-        rotvec = np.where(moving[:, None], x[:, :3], 0.0)
+        extrinsics = x[:6 * count].reshape(count, 6)
+        rotvec = np.where(moving[:, None], extrinsics[:, :3], 0.0)
         R = Rotation.from_rotvec(rotvec).as_matrix() @ R0
-        centres = centres0 + np.where(moving[:, None], x[:, 3:6], 0.0)
+        centres = centres0 + np.where(moving[:, None], extrinsics[:, 3:6], 0.0)
         relative = centres - centres[reference]
         centres = centres[reference] + relative * (baseline0 / _mean_baseline(centres, reference))
         t = -np.einsum("cij,cj->ci", R, centres)
-        log_focal = x[:, 6] if refine_focal else np.zeros(count)
+        log_focal = np.broadcast_to(x[6 * count:], (count,)) if refine_focal else np.zeros(count)
         K = K0.copy()
         K[:, :2, :2] *= np.exp(log_focal)[:, None, None]
         return K, R, t, log_focal
 
     def residuals(x: np.ndarray) -> np.ndarray:
-        K, R, t, log_focal = unpack(x)
+        K, R, t, _ = unpack(x)
         P = K @ np.concatenate([R, t[:, :, None]], axis=2)  # (C, 3, 4)
         points = triangulate(P, ideal, weights)
         projected = np.einsum("cij,ncj->nci", P[:, :, :3], points[:, None, :].repeat(count, 1)) + P[None, :, :, 3]
@@ -117,11 +124,11 @@ def refine_rig(cameras: Cameras, pixels: np.ndarray, visible: np.ndarray, sigma:
         # (a robust prior would let a poorly constrained focal length run away): each residual r
         # becomes sign(r)·√(s² log(1 + r²/s²)), whose square is the Cauchy cost.
         robust = np.sign(error) * robust_scale * np.sqrt(np.log1p((error / robust_scale) ** 2))
-        prior = log_focal / focal_prior_sigma if refine_focal else np.zeros(0)
+        prior = x[6 * count:] / focal_prior_sigma
         return np.concatenate([robust, prior])
 
-    x0 = np.zeros(7 * count)
-    scale = np.tile(np.r_[[1e-2] * 3, [1e-2 * baseline0] * 3, [1e-2]], count)
+    x0 = np.zeros(6 * count + focal_unknowns)
+    scale = np.r_[np.tile(np.r_[[1e-2] * 3, [1e-2 * baseline0] * 3], count), [1e-2] * focal_unknowns]
     solution = least_squares(residuals, x0, method="trf", x_scale=scale, max_nfev=max_evaluations)
     K, R, t, _ = unpack(solution.x)
     dtype = cameras.dtype

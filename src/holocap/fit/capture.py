@@ -82,6 +82,11 @@ class CaptureOptions:
     relabel_swaps: undo the detector's left/right swaps (``holocap.fit.mirror``) before initialising.
     self_calibrate: with several views, refine the initial rig's extrinsics by bundle adjustment
         of the detections (``holocap.camera.refine_rig``) before the body fit.
+    same_lens: the cameras are of one make and model at one zoom, so their field of view is
+        one unknown: the rig's bundle adjustments also refine one factor on every focal length
+        (where they come from the field-of-view prior, without ``intrinsics``). Per-camera focal
+        lengths follow each view's detector bias and made captures worse; on rigs of different
+        lenses one factor cannot fit and ran away (docs/BENCHMARKS.md, "One field of view").
     window, overlap: a sequence longer than ``window`` frames is fitted in windows of that many
         frames sharing ``overlap`` (memory bounded by the window; rig and shape from a first pass
         over frames spread across the whole sequence); None fits every frame at once.
@@ -98,6 +103,7 @@ class CaptureOptions:
     optimise: bool = True
     relabel_swaps: bool = True
     self_calibrate: bool = True
+    same_lens: bool = False
     window: int | None = 200
     overlap: int = 20
 
@@ -534,7 +540,7 @@ class _SpanProblem:
             stage_start = time.perf_counter()
             depth = float(np.median(views[reference].t[views[reference].ok, 2]))
             starts = {"body PnP": cameras, "essential matrices": _epipolar_rig(observations, cameras, reference, depth)}
-            cameras, calibration = _self_calibrate_best(observations, starts, reference)
+            cameras, calibration = _self_calibrate_best(observations, starts, reference, self._shared_focal)
             self._time("calibrate", stage_start)
 
         # A rig settled by the bundle adjustment of the detections is kept: refining it again through
@@ -599,6 +605,11 @@ class _SpanProblem:
                     placement.reposed.sum())
         return placement
 
+    @property
+    def _shared_focal(self) -> bool:
+        """Whether the rig's bundle adjustments refine a focal factor shared by all views."""
+        return self.options.same_lens and self.options.intrinsics is None
+
     def _offsets_agree(self, observations: Observations, check: _OffsetCheck, cameras: Cameras) -> bool:
         """Whether the rig fits the detections better shifted by the offsets (in whole frames) than not.
 
@@ -608,7 +619,7 @@ class _SpanProblem:
         """
         costs = []
         for candidate in (observations, check.rounded):
-            _, report = _self_calibrate(candidate, cameras, self.reference, max_points=OFFSET_CHECK_TRACKS)
+            _, report = _self_calibrate(candidate, cameras, self.reference, OFFSET_CHECK_TRACKS, self._shared_focal)
             costs.append(report["cost_after"] / report["detections"] if "detections" in report else np.inf)
         names = observations.camera_names
         offsets = ", ".join(f"{name} {1000 * offset:+.0f} ms" for name, offset in zip(names, check.offsets) if offset)
@@ -752,19 +763,19 @@ def _rig_visible(observations: Observations) -> np.ndarray:
 
 
 def _self_calibrate(observations: Observations, cameras: Cameras, reference: int,
-                    max_points: int = 3000) -> tuple[Cameras, dict]:
+                    max_points: int = 3000, shared_focal: bool = False) -> tuple[Cameras, dict]:
     """The rig's extrinsics refined by bundle adjustment of the body and hand landmarks seen in two or more
-    views at once (``_rig_visible``).
+    views at once (``_rig_visible``), and with ``shared_focal`` one factor on all focal lengths.
 
-    Focal lengths stay as they are (the field-of-view prior or known intrinsics): refining them too
-    from MediaPipe's detections made captures worse (docs/BENCHMARKS.md, "Self-calibration"): the
-    detections' own optimum puts them 7–13% off on the Pose2Sim demo even from the true calibration
-    (benchmarks/calibration_bound.py).
+    Each camera's own focal length stays as it is: refining each from MediaPipe's detections made
+    captures worse (docs/BENCHMARKS.md, "Self-calibration"): the detections' own optimum puts them
+    7–13% off on the Pose2Sim demo even from the true calibration (benchmarks/calibration_bound.py).
+    One shared factor averages those biases: from the prior's −10% on the demo it reaches −6%.
     """
     try:
         result = refine_rig(cameras, _as_tracks(observations.mean), _as_tracks(_rig_visible(observations)),
-                            _as_tracks(observations.sigma), reference=reference, refine_focal=False,
-                            max_points=max_points)
+                            _as_tracks(observations.sigma), reference=reference, refine_focal=shared_focal,
+                            shared_focal=True, max_points=max_points)
     except ValueError as error:  # too few landmarks seen twice: keep the PnP rig
         logger.warning("self-calibration skipped: %s", error)
         return cameras, {"skipped": str(error)}
@@ -782,13 +793,13 @@ def _epipolar_rig(observations: Observations, cameras: Cameras, reference: int, 
 
 
 def _self_calibrate_best(observations: Observations, starts: dict[str, Cameras],
-                         reference: int) -> tuple[Cameras, dict]:
+                         reference: int, shared_focal: bool) -> tuple[Cameras, dict]:
     """Of several initial rigs, the one whose bundle adjustment (``_self_calibrate``) ends at the
     lowest cost, refined on the full track set. Why several: the adjustment is local, and neither
     start is always near the truth — PnP of the initialised body inherits the body's errors, an
     essential matrix the detector's left/right confusions (docs/BENCHMARKS.md, "Initial rig").
     The starts are compared on a third of the tracks, which costs less than adjusting each fully."""
-    trials = {name: _self_calibrate(observations, start, reference, max_points=START_TRIAL_TRACKS)
+    trials = {name: _self_calibrate(observations, start, reference, START_TRIAL_TRACKS, shared_focal)
               for name, start in starts.items()}
     finished = {name: trial for name, trial in trials.items() if "skipped" not in trial[1]}
     if not finished:
@@ -800,7 +811,7 @@ def _self_calibrate_best(observations: Observations, starts: dict[str, Cameras],
     for name, (_, report) in finished.items():
         if report["cost_after"] < (1.0 - START_MARGIN) * finished[best][1]["cost_after"]:
             best = name
-    cameras, report = _self_calibrate(observations, finished[best][0], reference)
+    cameras, report = _self_calibrate(observations, finished[best][0], reference, shared_focal=shared_focal)
     return cameras, {**report, "start": best,
                      "trial_cost_by_start": {name: trial[1]["cost_after"] for name, trial in finished.items()}}
 
