@@ -781,7 +781,8 @@ def _self_calibrate(observations: Observations, cameras: Cameras, reference: int
         return cameras, {"skipped": str(error)}
     return result.cameras, {"cost_before": result.cost_before, "cost_after": result.cost_after,
                             "points": result.points, "detections": result.detections,
-                            "evaluations": result.evaluations}
+                            "evaluations": result.evaluations,
+                            "focal_lengths": "one factor refined for all cameras" if shared_focal else "kept"}
 
 
 def _epipolar_rig(observations: Observations, cameras: Cameras, reference: int, depth: float) -> Cameras:
