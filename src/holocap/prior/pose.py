@@ -102,7 +102,11 @@ class PosePrior(torch.nn.Module):
         global_orient, body_pose, left, right = _pose_tensors(params)
         body = -self.body_log_prob(global_orient, body_pose)
         body = body + self.limit_weight * self.limits.body_energy(body_pose, self.unmodelled_body_joints)
-        hands = -self.hand_log_prob(left) - self.hand_log_prob(right, right=True)
+        # Both hands in one pass of the flow (the right mirrored onto the left): half the flow's
+        # operator calls, which dominate its cost at a capture's batch sizes.
+        skeleton = self.hand.skeleton
+        both = torch.cat([hand_features(skeleton, left), hand_features(skeleton, right, right=True)])
+        hands = -self.hand.log_prob_q(both).reshape(2, -1).sum(0)
         return alpha_body * body + alpha_hand * hands
 
     # ------------------------------------------------------------ sampling
