@@ -24,6 +24,7 @@ import numpy as np
 
 from holocap.camera import load_qualisys_calibration
 from holocap.observe import MediaPipeHolistic, SigmaModel, calibration_report, fit_sigma_model, observe
+from holocap.observe.sigma import packaged_sigma_model
 
 sys_path = Path(__file__).resolve().parent
 import sys  # noqa: E402
@@ -62,7 +63,11 @@ def main() -> None:
     results = {"held_out_blocks": calibration_report(fitted, confidence[test], scale[test], error[test],
                                                           mask[test]),
                "uncalibrated_guess_held_out": calibration_report(guess, confidence[test], scale[test],
-                                                                    error[test], mask[test])}
+                                                                    error[test], mask[test]),
+               # The σ model holocap ships now (docs/BENCHMARKS.md says where it was fitted), on every frame.
+               "shipped_model_all_frames": calibration_report(packaged_sigma_model(detector.name,
+                                                                                   detector.landmark_sets),
+                                                              confidence, scale, error, mask)}
     final = fit_sigma_model(detector.landmark_sets, confidence, scale, error, mask, source=source)
     results["slopes"] = dict(zip([n for n, _ in detector.landmark_sets], np.round(final.slope, 3).tolist()))
     index = final.set_index

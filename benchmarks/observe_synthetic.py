@@ -1,19 +1,22 @@
 """MediaPipe Holistic on synthetic renders with exact ground truth: landmark embedding on the mesh,
 pixel accuracy by visibility, and σ calibration.
 
-    .venv/bin/python benchmarks/observe_synthetic.py DATASET [--make N_SCENES] [--res 384] [--write] [--write-sigma]
+    .venv/bin/python benchmarks/observe_synthetic.py DATASET... [--make N_SCENES] [--res 384] [--write] [--write-sigma]
 
-DATASET is a holocap.synth dataset (``--make N`` renders N one-frame, 4-view portrait scenes into it
-first, resumably: seed 0, Cycles 8 samples, no occluders or distractors, 40 % head-and-shoulders
+Each DATASET is a holocap.synth dataset (``--make N`` renders N one-frame, 4-view portrait scenes into
+the first, resumably: seed 0, Cycles 8 samples, no occluders or distractors, 40 % head-and-shoulders
 close-up cameras so faces are large enough for the face model). The figures in docs/BENCHMARKS.md
 are from ``--make 48 --write`` (about 40 s per frame on the 2-core machine). Scenes are split in two: even scenes **fit** (the embedding: each landmark triangulated
 from the views that saw it, then ``embed_landmarks`` over frames; and the σ model), odd scenes
 **test**: ground-truth 2D landmarks are the embedded points of the true mesh, projected with the
 exact cameras; a landmark counts as occluded when the mesh vertex with the largest weight is not
-visible in that view. ``--write`` refits the embedding on every frame and ships it as
+visible in that view. σ is fitted and tested on detections whose left/right swaps are undone against
+the ground truth, as the capture undoes them before weighing detections (``holocap.fit.mirror``);
+the raw detections' figure is reported beside it. ``--write`` refits the embedding on every frame and ships it as
 src/holocap/data/landmarks/mediapipe_*.npz; ``--write-sigma`` refits the σ model on every frame and
 ships it as src/holocap/data/observe/sigma_mediapipe_holistic.npz (replacing the demo-calibrated one
-of ``benchmarks/observe_sigma_calibration.py``).
+of ``benchmarks/observe_sigma_calibration.py``); with ``--sigma-sets mediapipe_face`` only those sets'
+σ are replaced (the shipped model: the demo's body and hands, the renders' face).
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ from holocap.observe import MediaPipeHolistic, calibration_report, fit_sigma_mod
 from holocap.observe.detector import FrameDetection
 from holocap.observe.embedding import embed_landmarks
 from holocap.observe.mediapipe_holistic import swap_sides
-from holocap.observe.sigma import packaged_sigma_model
+from holocap.observe.sigma import SigmaModel, packaged_sigma_model
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -111,13 +114,28 @@ def side_corrected(sample: dict) -> tuple[dict, int]:
     return {**sample, **out}, flips
 
 
+def merged_sigma(shipped: SigmaModel, fitted: SigmaModel, names: list[str]) -> SigmaModel:
+    """``shipped`` with the sets ``names`` taken from ``fitted`` (each set's σ from the data that
+    calibrates it best: the Pose2Sim demo never shows a face, the renders do)."""
+    set_names = [name for name, _ in shipped.landmark_sets]
+    if unknown := sorted(set(names) - set(set_names)):
+        raise SystemExit(f"--sigma-sets: unknown sets {unknown}; the detector has {set_names}")
+    replaced = np.isin(np.array(set_names), names)
+    return SigmaModel(shipped.landmark_sets, np.where(replaced[shipped.set_index], fitted.log_scale, shipped.log_scale),
+                      np.where(replaced, fitted.slope, shipped.slope), shipped.min_sigma,
+                      f"{', '.join(names)}: {fitted.source}; the other sets: {shipped.source}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("dataset", type=Path)
+    parser.add_argument("datasets", type=Path, nargs="+")
     parser.add_argument("--make", type=int, default=0, help="render this many scenes first (holocap.synth)")
     parser.add_argument("--res", type=int, default=384)
     parser.add_argument("--write", action="store_true")
     parser.add_argument("--write-sigma", action="store_true")
+    parser.add_argument("--sigma-sets", default=None,
+                        help="comma-separated sets whose σ --write-sigma replaces (default: all); the others keep "
+                             "the shipped model's")
     args = parser.parse_args()
     if args.make:
         from holocap.synth.dataset import generate
@@ -125,16 +143,18 @@ def main() -> None:
 
         config = SceneConfig(num_views=4, num_frames=1, resolution=args.res, samples=8, aspect="portrait",
                              distractor_probability=0.0, max_occluders=0, closeup_probability=0.4)
-        print(generate(args.dataset, args.make, config, seed=0))
+        print(generate(args.datasets[0], args.make, config, seed=0))
     detector = MediaPipeHolistic()
-    samples = detect_all(args.dataset, detector)
+    samples = [{**sample, "name": f"{dataset.name}/{sample['name']}"}
+               for dataset in args.datasets for sample in detect_all(dataset, detector)]
     if len(samples) < 4:
-        raise SystemExit(f"{args.dataset}: only {len(samples)} rendered frames; need at least 4")
+        raise SystemExit(f"{', '.join(map(str, args.datasets))}: only {len(samples)} rendered frames; need at least 4")
     # Even scenes fit, odd scenes test: the frames of one sequence are near-identical, so they must
     # not be split between the two sides.
-    scenes = sorted({s["name"].split("/")[0] for s in samples})
-    fit = [s for s in samples if scenes.index(s["name"].split("/")[0]) % 2 == 0]
-    test = [s for s in samples if scenes.index(s["name"].split("/")[0]) % 2 == 1]
+    scene_of = lambda sample: sample["name"].rsplit("/", 1)[0]  # noqa: E731  (dataset/scene)
+    scenes = sorted({scene_of(s) for s in samples})
+    fit = [s for s in samples if scenes.index(scene_of(s)) % 2 == 0]
+    test = [s for s in samples if scenes.index(scene_of(s)) % 2 == 1]
     sigma_guess = packaged_sigma_model(detector.name, detector.landmark_sets)
 
     flips = 0
@@ -182,8 +202,13 @@ def main() -> None:
             occluded.append(~s["vertex_visible"][:, main])
         return np.concatenate(errors), np.concatenate(occluded)
 
-    fit_error, _ = ground_truth(fit)
     test_error, test_occluded = ground_truth(test)
+    # The capture undoes the detector's left/right swaps before σ weighs a detection
+    # (holocap.fit.mirror), so σ is also fitted and tested on the side-corrected detections.
+    fit_corrected = [side_corrected(s)[0] for s in fit]
+    test_corrected = [side_corrected(s)[0] for s in test]
+    fit_corrected_error, _ = ground_truth(fit_corrected)
+    test_corrected_error, _ = ground_truth(test_corrected)
     confidence = lambda group: np.concatenate([s["confidence"] for s in group])  # noqa: E731
     scale = lambda group: np.concatenate([s["region_scale"] for s in group])  # noqa: E731
     detected = lambda group: np.concatenate([s["visible"] for s in group])  # noqa: E731
@@ -195,20 +220,24 @@ def main() -> None:
             row[f"median_px_{label}"] = float(np.median(e[mask])) if mask.any() else None
             row[f"count_{label}"] = int(mask.sum())
         results["pixel_error"][name] = row
-    sigma = fit_sigma_model(detector.landmark_sets, confidence(fit), scale(fit), fit_error, detected(fit),
-                            source=f"synthetic renders ({args.dataset.name}, {len(fit)} frames x 4 views), "
-                                   "benchmarks/observe_synthetic.py")
-    results["sigma_test"] = calibration_report(sigma, confidence(test), scale(test), test_error, detected(test))
-    results["sigma_shipped_before_on_test"] = calibration_report(sigma_guess, confidence(test), scale(test),
-                                                                 test_error, detected(test))
+    sigma = fit_sigma_model(detector.landmark_sets, confidence(fit_corrected), scale(fit_corrected),
+                            fit_corrected_error, detected(fit_corrected))
+    results["sigma_test_side_corrected"] = calibration_report(
+        sigma, confidence(test_corrected), scale(test_corrected), test_corrected_error, detected(test_corrected))
+    results["sigma_test_raw"] = calibration_report(sigma, confidence(test), scale(test), test_error, detected(test))
+    results["sigma_shipped_before_on_test_side_corrected"] = calibration_report(
+        sigma_guess, confidence(test_corrected), scale(test_corrected), test_corrected_error, detected(test_corrected))
     print(json.dumps(results, indent=1))
     if args.write_sigma:  # the shipped σ model uses every frame (fit and test), as the embedding does
-        every = fit + test  # in the order of the errors below
+        every = fit_corrected + test_corrected  # in the order of the errors below
+        names = ", ".join(dataset.name for dataset in args.datasets)
         shipped_sigma = fit_sigma_model(detector.landmark_sets, confidence(every), scale(every),
-                                        np.concatenate([fit_error, test_error]), detected(every),
-                                        source=f"synthetic renders ({args.dataset.name}, {len(every)} frames x "
-                                               "4 views), benchmarks/observe_synthetic.py --write-sigma")
+                                        np.concatenate([fit_corrected_error, test_corrected_error]), detected(every),
+                                        source=f"synthetic renders ({names}; {len(every)} frames x 4 views, "
+                                               "left/right swaps undone), benchmarks/observe_synthetic.py --write-sigma")
         target = ROOT / "src" / "holocap" / "data" / "observe" / "sigma_mediapipe_holistic.npz"
+        if args.sigma_sets is not None:
+            shipped_sigma = merged_sigma(sigma_guess, shipped_sigma, args.sigma_sets.split(","))
         shipped_sigma.save(target)
         print(f"wrote {target.relative_to(ROOT)}")
     if args.write:  # the shipped embedding uses every frame (fit and test)
