@@ -53,8 +53,8 @@ class RigRefinement:
 
 def refine_rig(cameras: Cameras, pixels: np.ndarray, visible: np.ndarray, sigma: np.ndarray, reference: int = 0,
                refine_focal: bool = True, shared_focal: bool = False, focal_prior_sigma: float = 0.25,
-               robust_scale: float = 3.0,
-               max_points: int = 3000, max_evaluations: int = 60, seed: int = 0) -> RigRefinement:
+               robust_scale: float = 3.0, max_points: int = 3000, max_evaluations: int = 60,
+               seed: int = 0) -> RigRefinement:
     """Refine extrinsics and focal lengths of C cameras from N multi-view point tracks.
 
     Args:

@@ -775,7 +775,7 @@ def _self_calibrate(observations: Observations, cameras: Cameras, reference: int
     try:
         result = refine_rig(cameras, _as_tracks(observations.mean), _as_tracks(_rig_visible(observations)),
                             _as_tracks(observations.sigma), reference=reference, refine_focal=shared_focal,
-                            shared_focal=True, max_points=max_points)
+                            shared_focal=shared_focal, max_points=max_points)
     except ValueError as error:  # too few landmarks seen twice: keep the PnP rig
         logger.warning("self-calibration skipped: %s", error)
         return cameras, {"skipped": str(error)}
