@@ -5,8 +5,9 @@ pixel accuracy by visibility, and σ calibration.
 
 Each DATASET is a holocap.synth dataset (``--make N`` renders N one-frame, 4-view portrait scenes into
 the first, resumably: seed 0, Cycles 8 samples, no occluders or distractors, 40 % head-and-shoulders
-close-up cameras so faces are large enough for the face model). The figures in docs/BENCHMARKS.md
-are from ``--make 48 --write`` (about 40 s per frame on the 2-core machine). Scenes are split in two: even scenes **fit** (the embedding: each landmark triangulated
+close-up cameras so faces are large enough for the face model). The first figures in
+docs/BENCHMARKS.md are from ``--make 48 --write`` (about 40 s per frame on the 2-core machine), the
+sixth session's from ``out/synth_sigma --make 48 --res 384`` (about 20 s per frame). Scenes are split in two: even scenes **fit** (the embedding: each landmark triangulated
 from the views that saw it, then ``embed_landmarks`` over frames; and the σ model), odd scenes
 **test**: ground-truth 2D landmarks are the embedded points of the true mesh, projected with the
 exact cameras; a landmark counts as occluded when the mesh vertex with the largest weight is not
@@ -91,7 +92,7 @@ MEDIAPIPE_TO_JOINT = {11: "left_shoulder", 12: "right_shoulder", 13: "left_elbow
 def side_corrected(sample: dict) -> tuple[dict, int]:
     """The sample's detections with each view's left/right labelling chosen to match the ground-truth
     joints (MediaPipe flips sides on single images, mostly in views from behind): for the embedding
-    only; accuracy and σ are measured on the raw detections."""
+    and σ; pixel accuracy is measured on the raw detections."""
     from holocap.model.body_joints import JOINT_BONES
 
     names = list(JOINT_BONES)
@@ -157,14 +158,15 @@ def main() -> None:
     test = [s for s in samples if scenes.index(scene_of(s)) % 2 == 1]
     sigma_guess = packaged_sigma_model(detector.name, detector.landmark_sets)
 
-    flips = 0
+    corrected = {id(s): side_corrected(s) for s in samples}
+    flips = sum(flipped for _, flipped in corrected.values())
+    fit_corrected = [corrected[id(s)][0] for s in fit]
+    test_corrected = [corrected[id(s)][0] for s in test]
 
     def targets(group):
-        nonlocal flips
+        """Triangulated detections of side-corrected samples."""
         points, valid = [], []
         for s in group:
-            s, flipped = side_corrected(s)
-            flips += flipped
             # Views must agree to within 8 % of the landmark's region size (at least 4 px): σ is a
             # quarter of that, as triangulate_tracks accepts views within 4σ.
             tolerance = np.maximum(4.0, 0.08 * np.nan_to_num(s["region_scale"], nan=0.0)[:, sigma_guess.set_index])
@@ -173,9 +175,9 @@ def main() -> None:
             valid.append(accepted)
         return np.stack(points), np.stack(valid)
 
-    fit_points, fit_valid = targets(fit)
+    fit_points, fit_valid = targets(fit_corrected)
     fit_vertices = np.stack([s["vertices"] for s in fit])
-    test_points, test_valid = targets(test)
+    test_points, test_valid = targets(test_corrected)
     test_vertices = np.stack([s["vertices"] for s in test])
     results = {"frames": {"fit": len(fit), "test": len(test)}, "views_side_corrected": None, "embedding_residual_mm": {}, "pixel_error": {}}
     sets = {}
@@ -188,7 +190,7 @@ def main() -> None:
             "landmarks_embedded": int(np.isfinite(residual).sum()), "of": int(part.stop - part.start),
             "median_fit_mm": float(np.nanmedian(residual) * 1000) if np.isfinite(residual).any() else None,
             "median_test_mm": float(np.median(held) * 1000) if held.size else None}
-    results["views_side_corrected"] = f"{flips} view-frames (all triangulations)"
+    results["views_side_corrected"] = f"{flips} view-frames"
     # Ground-truth 2D of every landmark in every view: the embedded point of the true mesh, projected.
     def ground_truth(group):
         errors, occluded = [], []
@@ -204,9 +206,7 @@ def main() -> None:
 
     test_error, test_occluded = ground_truth(test)
     # The capture undoes the detector's left/right swaps before σ weighs a detection
-    # (holocap.fit.mirror), so σ is also fitted and tested on the side-corrected detections.
-    fit_corrected = [side_corrected(s)[0] for s in fit]
-    test_corrected = [side_corrected(s)[0] for s in test]
+    # (holocap.fit.mirror), so σ is fitted and tested on the side-corrected detections.
     fit_corrected_error, _ = ground_truth(fit_corrected)
     test_corrected_error, _ = ground_truth(test_corrected)
     confidence = lambda group: np.concatenate([s["confidence"] for s in group])  # noqa: E731
@@ -241,7 +241,7 @@ def main() -> None:
         shipped_sigma.save(target)
         print(f"wrote {target.relative_to(ROOT)}")
     if args.write:  # the shipped embedding uses every frame (fit and test)
-        all_points, all_valid = targets(samples)
+        all_points, all_valid = targets([corrected[id(s)][0] for s in samples])
         all_vertices = np.stack([s["vertices"] for s in samples])
         shipped = {}
         for (name, _), part in zip(detector.landmark_sets, detector.region_slices):
