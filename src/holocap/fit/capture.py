@@ -42,13 +42,13 @@ FILE_VERSION = 1
 # A camera that sees fewer visible landmarks than this over the whole sequence is dropped.
 MIN_LANDMARKS_PER_CAMERA = 50
 SOLE_POINTS_PER_FOOT = 6
-# Tracks of each bundle adjustment that compares the rig's starts (``_self_calibrate_best``).
-START_TRIAL_TRACKS = 1000
+# Tracks of each trial bundle adjustment — those that compare the rig's starts
+# (``_self_calibrate_best``) and those that check estimated time offsets: a third of the
+# self-calibration's, since trials compare costs and do not keep the rig. One count for both, so
+# the offset check's unshifted trial is the PnP start's trial and is not run twice.
+TRIAL_TRACKS = 1000
 # Relative cost margin by which a later rig start must beat the earlier ones.
 START_MARGIN = 0.01
-# Tracks of each of the two bundle adjustments that check estimated time offsets (a third of the
-# self-calibration's: the check compares costs, it does not keep the rig).
-OFFSET_CHECK_TRACKS = 1000
 # The initialisation's inverse kinematics runs on every IK_FRAME_STEP-th frame (the rest interpolated).
 IK_FRAME_STEP = 2
 
@@ -528,19 +528,21 @@ class _SpanProblem:
                                                           cameras.t[reference].double().numpy())
         initial = initial.replace(global_orient=global_orient, transl=transl)
         self._time("initialise", stage_start)
-        offsets_accepted = False
+        offsets_accepted, pnp_trial = False, None
         if offset_check is not None:
             self._tell("check time offsets")
             stage_start = time.perf_counter()
-            offsets_accepted = self._offsets_agree(observations, offset_check, cameras)
+            offsets_accepted, unshifted_trial = self._offsets_agree(observations, offset_check, cameras)
             observations = offset_check.applied if offsets_accepted else observations
+            pnp_trial = None if offsets_accepted else unshifted_trial  # the same adjustment as the PnP start's trial
             self._time("check time offsets", stage_start)
         if not fixed and options.self_calibrate and count > 1:
             self._tell("calibrate")
             stage_start = time.perf_counter()
             depth = float(np.median(views[reference].t[views[reference].ok, 2]))
             starts = {"body PnP": cameras, "essential matrices": _epipolar_rig(observations, cameras, reference, depth)}
-            cameras, calibration = _self_calibrate_best(observations, starts, reference, self._shared_focal)
+            cameras, calibration = _self_calibrate_best(observations, starts, reference, self._shared_focal,
+                                                        {"body PnP": pnp_trial} if pnp_trial else {})
             self._time("calibrate", stage_start)
 
         # A rig settled by the bundle adjustment of the detections is kept: refining it again through
@@ -610,26 +612,28 @@ class _SpanProblem:
         """Whether the rig's bundle adjustments refine a focal factor shared by all views."""
         return self.options.same_lens and self.options.intrinsics is None
 
-    def _offsets_agree(self, observations: Observations, check: _OffsetCheck, cameras: Cameras) -> bool:
-        """Whether the rig fits the detections better shifted by the offsets (in whole frames) than not.
+    def _offsets_agree(self, observations: Observations, check: _OffsetCheck,
+                       cameras: Cameras) -> tuple[bool, tuple[Cameras, dict]]:
+        """Whether the rig fits the detections better shifted by the offsets (in whole frames) than
+        not, and the trial adjustment (``_self_calibrate``) of the unshifted detections.
 
         Motion cross-correlation finds an offset on any rig, synchronised or not (+39 ms on the
         synchronised Pose2Sim demo); a wrong one misaligns every moving landmark across views, so
         the bundle adjustment's cost per detection, unshifted vs shifted, decides.
         """
-        costs = []
-        for candidate in (observations, check.rounded):
-            _, report = _self_calibrate(candidate, cameras, self.reference, OFFSET_CHECK_TRACKS, self._shared_focal)
-            costs.append(report["cost_after"] / report["detections"] if "detections" in report else np.inf)
+        trials = [_self_calibrate(candidate, cameras, self.reference, TRIAL_TRACKS, self._shared_focal)
+                  for candidate in (observations, check.rounded)]
+        costs = [report["cost_after"] / report["detections"] if "detections" in report else np.inf
+                 for _, report in trials]
         names = observations.camera_names
         offsets = ", ".join(f"{name} {1000 * offset:+.0f} ms" for name, offset in zip(names, check.offsets) if offset)
         if costs[1] < costs[0]:
             logger.info("time offsets %s confirmed by the geometry (cost per detection %.3f vs %.3f unshifted)",
                         offsets, costs[1], costs[0])
-            return True
+            return True, trials[0]
         self._warn(f"time offsets estimated from motion ({offsets}) disagree with the cameras' geometry "
                    f"(cost per detection {costs[1]:.3f} shifted vs {costs[0]:.3f} unshifted): not applied")
-        return False
+        return False, trials[0]
 
     def _tell(self, stage: str) -> None:
         _tell(self.progress, stage)
@@ -793,14 +797,16 @@ def _epipolar_rig(observations: Observations, cameras: Cameras, reference: int, 
     return replace(cameras, R=torch.as_tensor(R, dtype=cameras.R.dtype), t=torch.as_tensor(t, dtype=cameras.t.dtype))
 
 
-def _self_calibrate_best(observations: Observations, starts: dict[str, Cameras],
-                         reference: int, shared_focal: bool) -> tuple[Cameras, dict]:
+def _self_calibrate_best(observations: Observations, starts: dict[str, Cameras], reference: int,
+                         shared_focal: bool, done: dict[str, tuple[Cameras, dict]]) -> tuple[Cameras, dict]:
     """Of several initial rigs, the one whose bundle adjustment (``_self_calibrate``) ends at the
     lowest cost, refined on the full track set. Why several: the adjustment is local, and neither
     start is always near the truth — PnP of the initialised body inherits the body's errors, an
     essential matrix the detector's left/right confusions (docs/BENCHMARKS.md, "Initial rig").
-    The starts are compared on a third of the tracks, which costs less than adjusting each fully."""
-    trials = {name: _self_calibrate(observations, start, reference, START_TRIAL_TRACKS, shared_focal)
+    The starts are compared on a third of the tracks, which costs less than adjusting each fully;
+    ``done`` holds trials of some starts already run (same observations, reference and tracks)."""
+    trials = {name: done[name] if name in done else _self_calibrate(observations, start, reference, TRIAL_TRACKS,
+                                                                     shared_focal)
               for name, start in starts.items()}
     finished = {name: trial for name, trial in trials.items() if "skipped" not in trial[1]}
     if not finished:
