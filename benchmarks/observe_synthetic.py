@@ -117,7 +117,7 @@ def side_corrected(sample: dict) -> tuple[dict, int]:
 
 def merged_sigma(shipped: SigmaModel, fitted: SigmaModel, names: list[str]) -> SigmaModel:
     """``shipped`` with the sets ``names`` taken from ``fitted`` (each set's σ from the data that
-    calibrates it best: the Pose2Sim demo never shows a face, the renders do)."""
+    calibrates it best: the Pose2Sim demo shows a face in 1 of 400 views, the renders in 44%)."""
     set_names = [name for name, _ in shipped.landmark_sets]
     if unknown := sorted(set(names) - set(set_names)):
         raise SystemExit(f"--sigma-sets: unknown sets {unknown}; the detector has {set_names}")
