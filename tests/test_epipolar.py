@@ -49,3 +49,6 @@ def test_too_few_correspondences_give_no_pose(generator):
     np.testing.assert_array_equal(R[1], np.eye(3))
     np.testing.assert_array_equal(t[1], 0.0)
     assert support[1] == 0
+    # A camera that shares no point with the reference gets no pose either.
+    visible[:, 1] = False
+    assert rig_from_tracks(pixels, visible, truth.K.double().numpy(), 0, 4.0)[2][1] == 0

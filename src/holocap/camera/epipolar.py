@@ -38,15 +38,21 @@ def essential_matrix(first: np.ndarray, second: np.ndarray, K_first: np.ndarray,
 
     The pixel threshold is converted to normalised coordinates with the mean focal length of the two.
     """
-    inliers = np.zeros(len(first), dtype=bool)
     if len(first) < MIN_CORRESPONDENCES:
-        return EssentialMatrix(None, inliers)
-    a, b = undistort_pixels(first, K_first, dist_first), undistort_pixels(second, K_second, dist_second)
-    focal = 0.5 * (K_first[0, 0] + K_second[0, 0])
+        return EssentialMatrix(None, np.zeros(len(first), dtype=bool))
+    return _essential_of_normalised(undistort_pixels(first, K_first, dist_first),
+                                    undistort_pixels(second, K_second, dist_second),
+                                    threshold_px / (0.5 * (K_first[0, 0] + K_second[0, 0])))
+
+
+def _essential_of_normalised(a: np.ndarray, b: np.ndarray, threshold: float) -> EssentialMatrix:
+    """``essential_matrix`` of N ≥ ``MIN_CORRESPONDENCES`` correspondences (N, 2) already in
+    normalised coordinates, the inlier threshold in those units too."""
+    inliers = np.zeros(len(a), dtype=bool)
     # USAC rather than plain RANSAC: its local optimisation refits the model to the inliers, where plain
     # RANSAC keeps a minimal sample's model (tests/test_epipolar.py: 9° off with RANSAC, < 0.5° with USAC).
     E, mask = cv2.findEssentialMat(a, b, focal=1.0, pp=(0.0, 0.0), method=cv2.USAC_ACCURATE, prob=0.999,
-                                   threshold=threshold_px / focal)
+                                   threshold=threshold)
     if E is None or mask is None:
         return EssentialMatrix(None, inliers)
     # With degenerate data OpenCV stacks several 3×3 solutions; the first is its best.
@@ -82,13 +88,14 @@ def rig_from_tracks(pixels: np.ndarray, visible: np.ndarray, K: np.ndarray, refe
             support[camera] = int(seen[:, camera].sum())
             continue
         both = seen[:, reference] & seen[:, camera]
-        first, second = pixels[both, reference], pixels[both, camera]
-        essential = essential_matrix(first, second, K[reference], K[camera], dist[reference], dist[camera],
-                                     threshold_px)
+        if both.sum() < MIN_CORRESPONDENCES:
+            continue
+        a = undistort_pixels(pixels[both, reference], K[reference], dist[reference])
+        b = undistort_pixels(pixels[both, camera], K[camera], dist[camera])
+        essential = _essential_of_normalised(a, b, threshold_px / (0.5 * (K[reference][0, 0] + K[camera][0, 0])))
         if essential.E is None or essential.inliers.sum() < MIN_CORRESPONDENCES:
             continue
-        a = undistort_pixels(first[essential.inliers], K[reference], dist[reference])
-        b = undistort_pixels(second[essential.inliers], K[camera], dist[camera])
+        a, b = a[essential.inliers], b[essential.inliers]
         _, R, t, _ = cv2.recoverPose(essential.E, a, b, np.eye(3))
         t = t.ravel()
         # Both views in normalised coordinates: P = [I | 0] and [R | t], unit baseline.
