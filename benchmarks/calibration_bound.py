@@ -7,10 +7,9 @@ Starts ``holocap.camera.refine_rig`` (the capture's bundle adjustment of the det
 true Qualisys calibration — lens distortion included, so the detections are undistorted with the
 true lens model — and lets it converge: extrinsics only, each focal length free, and one factor on
 all focal lengths (the demo's four cameras are of one model: their true focal lengths agree within
-0.5%). If the
-detections were unbiased, it would stay at the truth; how far it moves, and whether it ends at a
-lower cost than the truth's, bounds what any calibration that minimises the detections'
-reprojection error can reach on this clip. Errors as in ``capture_pose2sim.py`` (similarity
+0.5%). If the detections were unbiased, it would stay at the truth; how far it moves, and whether
+it ends at a lower cost than the truth's, bounds what any calibration that minimises the
+detections' reprojection error can reach on this clip. Errors as in ``capture_pose2sim.py`` (similarity
 alignment of the camera centres). The observations are those ``capture_pose2sim.py`` (or
 ``holocap capture`` of the embedded sample) wrote; their time offsets are not applied. ``--sets``
 keeps only those landmark sets' detections (default: all), to see whether some landmarks are
