@@ -93,6 +93,22 @@ def test_held_out_hands_beat_random_hands(prior, model):
     assert torch.allclose(held, mirrored, atol=1e-3)
 
 
+def test_pose_energy_scores_each_hand_on_its_own(prior, model):
+    # Both hands go through the flow in one batch; each frame's energy must still be its body's and its
+    # own two hands' (the right mirrored), as separate evaluations give.
+    from holocap.prior.hands import sample_hand_poses
+
+    params = model.neutral_params(3).replace(left_hand_pose=sample_hand_poses(model, 3, seed=1),
+                                             right_hand_pose=sample_hand_poses(model, 3, seed=2)
+                                             * torch.tensor([1.0, -1.0, -1.0]))
+    with torch.no_grad():
+        energy = prior.energy(params)
+        body = prior.energy(params, alpha_hand=0.0)
+        hands = -prior.hand_log_prob(params.left_hand_pose) - prior.hand_log_prob(params.right_hand_pose, right=True)
+    torch.testing.assert_close(energy, body + hands)
+    assert hands.std() > 0  # the three frames' hands differ, so a mix-up between frames would show
+
+
 def test_samples_are_valid_parameters(prior, model):
     generator = torch.Generator().manual_seed(0)
     with torch.no_grad():
