@@ -6,8 +6,8 @@ import numpy as np
 import roma
 import torch
 
-from holocap.fit.initialise import (body_poses_in_view, placement_from_view_poses, pose_from_3d_points,
-                                    rig_from_view_poses)
+from holocap.fit.initialise import (_orientation_onto, body_poses_in_view, placement_from_view_poses,
+                                    pose_from_3d_points, rig_from_view_poses)
 from holocap.model.body_joints import body_joint_set
 from holocap.model.sampling import random_params
 from test_fit import look_at_cameras, surface_set
@@ -33,6 +33,25 @@ def test_inverse_kinematics_recovers_a_pose_from_centred_3d_points(model, genera
     assert (cosine > np.cos(np.radians(3))).all()
 
 
+def test_the_start_orientation_is_the_exact_rigid_registration(model, generator):
+    # Half a turn and more, which a gradient descent in the orientation alone can stall short of.
+    joints = body_joint_set()
+    posed = random_params(model, 3, generator, pose_std=0.15)
+    posed = posed.replace(global_orient=torch.zeros_like(posed.global_orient))
+    turns = torch.tensor([[0.0, 3.0, 0.0], [2.5, 0.0, 1.0], [0.3, -2.0, 0.4]])
+    with torch.no_grad():
+        targets = model(posed.replace(global_orient=turns), landmark_sets=[joints],
+                        vertices=False).landmarks["body_joints"] + torch.tensor([1.0, 0.5, 2.0])
+    weights = torch.ones(targets.shape[:2])
+    weights[2] = 0.0  # a frame with no target keeps its orientation
+    start = posed.replace(global_orient=torch.full((3, 3), 0.1))
+    found = _orientation_onto(model, joints, start, targets, weights)
+    error = roma.rotmat_geodesic_distance(roma.rotvec_to_rotmat(found[:2].double()),
+                                          roma.rotvec_to_rotmat(turns[:2].double()))
+    assert error.max() < np.radians(0.05)
+    assert torch.equal(found[2], start.global_orient[2])
+
+
 def test_rig_and_placement_from_per_frame_pnp(model, generator):
     cameras = look_at_cameras([[0.0, 0.2, 3.0], [2.7, 0.5, 1.2], [-2.5, 0.1, -1.8]])
     frames = 6
@@ -55,6 +74,10 @@ def test_rig_and_placement_from_per_frame_pnp(model, generator):
         visible = projection.depth[:, camera].numpy() > 0
         views.append(body_poses_in_view(body_points.numpy(), pixels, visible, cameras.K[camera].numpy()))
         assert views[-1].ok.all()
+    # Solving some frames only gives the same poses there and none elsewhere.
+    some = body_poses_in_view(body_points.numpy(), pixels, visible, cameras.K[2].numpy(), frames=np.array([1, 4]))
+    assert np.flatnonzero(some.ok).tolist() == [1, 4]
+    np.testing.assert_allclose(some.R[[1, 4]], views[2].R[[1, 4]], atol=1e-9)
     R, t, support = rig_from_view_poses(views, reference=0)
     truth_R = cameras.R @ cameras.R[0].T
     truth_t = cameras.t - (truth_R @ cameras.t[0][:, None])[..., 0]

@@ -51,6 +51,8 @@ TRIAL_TRACKS = 1000
 START_MARGIN = 0.01
 # The initialisation's inverse kinematics runs on every IK_FRAME_STEP-th frame (the rest interpolated).
 IK_FRAME_STEP = 2
+# Frames of each non-reference view whose PnP builds the initial rig (``_rig_pnp_frames``).
+RIG_PNP_FRAMES = 50
 
 
 class CaptureError(RuntimeError):
@@ -509,7 +511,9 @@ class _SpanProblem:
         views_to_place = range(count) if cameras is None else [reference]
         rig_visible = _rig_visible(observations)
         views = {c: body_poses_in_view(body_points, observations.mean[:, c], rig_visible[:, c], K[c].numpy(),
-                                       None if cameras is None else cameras.dist[c].numpy()) for c in views_to_place}
+                                       None if cameras is None else cameras.dist[c].numpy(),
+                                       frames=None if c == reference else _rig_pnp_frames(frames))
+                 for c in views_to_place}
         if not views[reference].ok.any():
             raise CaptureError(f"the body could not be placed in the reference view '{names[reference]}'")
         calibration = None
@@ -745,6 +749,14 @@ def _quality_in_chunks(span: _SpanProblem, observations: Observations, cameras: 
         errors.append(e)
         confidence.append(c)
     return np.concatenate(errors), np.concatenate(confidence)
+
+
+def _rig_pnp_frames(frames: int) -> np.ndarray:
+    """The frames whose PnP in a view other than the reference builds the initial rig: all of a short
+    span, ``RIG_PNP_FRAMES`` spread evenly over a longer one. Why: those views' per-frame poses only
+    feed the rig's robust averaging (the reference view's place the body in every frame), and
+    RANSAC PnP takes 10-13 ms a frame and view on the Pose2Sim demo."""
+    return np.unique(np.linspace(0, frames - 1, min(frames, RIG_PNP_FRAMES)).round().astype(int))
 
 
 def _as_tracks(array: np.ndarray) -> np.ndarray:

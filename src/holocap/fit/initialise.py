@@ -80,10 +80,29 @@ def pose_from_3d_points(model: HumanModel, landmark_set: LandmarkSet, targets: t
         parameters with body pose, global orientation and body shape fitted (translation is
         left for PnP).
     """
+    initial = initial.replace(global_orient=_orientation_onto(model, landmark_set, initial, targets, weights))
     fit = PointFit(model, landmark_set, targets, weights, initial, priors)
-    fit.run([Stage("orientation", ("global_orient",), iterations),
-             Stage("pose", ("global_orient", "body_pose", "body_shape"), 2 * iterations)])
+    fit.run([Stage("pose", ("global_orient", "body_pose", "body_shape"), 2 * iterations)])
     return fit.params().map(lambda t: t.detach())
+
+
+def _orientation_onto(model: HumanModel, landmark_set: LandmarkSet, initial: HumanParams, targets: torch.Tensor,
+                      weights: torch.Tensor) -> torch.Tensor:
+    """(F, 3) per-frame global orientation that best turns the initial pose's points onto the targets.
+
+    Why closed form: with the pose held, PointFit's energy in the orientation alone is a weighted
+    rigid registration of centred points, which Kabsch's method (``roma.rigid_points_registration``)
+    solves exactly; L-BFGS took 30 iterations for it (2.2 of the Pose2Sim demo's 7.3 s of IK) and
+    can stall half a turn away. Frames with fewer than 3 weighted points keep their orientation.
+    """
+    body_frame = initial.replace(global_orient=torch.zeros_like(initial.global_orient))
+    with torch.no_grad():
+        points = model(body_frame, landmark_sets=[landmark_set], vertices=False).landmarks[landmark_set.name]
+    weights = weights.to(points.dtype)
+    usable = (weights > 0).sum(dim=1) >= 3
+    rotation, _ = roma.rigid_points_registration(points, targets.to(points.dtype), weights=weights + 1e-9)
+    found = roma.rotmat_to_rotvec(rotation).to(initial.global_orient.dtype)
+    return torch.where(usable[:, None], found, initial.global_orient)
 
 
 @dataclass
@@ -100,7 +119,7 @@ class ViewPoses:
 
 def body_poses_in_view(body_points: np.ndarray, pixels: np.ndarray, visible: np.ndarray, K: np.ndarray,
                        dist: np.ndarray | None = None, inlier_fraction: float = 0.015,
-                       min_inlier_px: float = 4.0) -> ViewPoses:
+                       min_inlier_px: float = 4.0, frames: np.ndarray | None = None) -> ViewPoses:
     """PnP of the posed model against one view's detections, frame by frame.
 
     Args:
@@ -113,12 +132,13 @@ def body_poses_in_view(body_points: np.ndarray, pixels: np.ndarray, visible: np.
             is centimetres off, so a fixed threshold is too strict for a person filling a
             1920-pixel frame (8 px kept too few inliers for RANSAC to stop before its 1000
             iterations: 30 ms a frame and view on the Pose2Sim demo) and too loose for a small one.
+        frames: the frames to solve (default: all); the others are left without a pose.
     """
-    frames = body_points.shape[0]
-    rotations = np.tile(np.eye(3), (frames, 1, 1))
-    translations = np.zeros((frames, 3))
-    ok = np.zeros(frames, dtype=bool)
-    for frame in range(frames):
+    count = body_points.shape[0]
+    rotations = np.tile(np.eye(3), (count, 1, 1))
+    translations = np.zeros((count, 3))
+    ok = np.zeros(count, dtype=bool)
+    for frame in range(count) if frames is None else frames:
         seen = visible[frame]
         if seen.sum() < MIN_PNP_LANDMARKS:
             continue
