@@ -1,10 +1,11 @@
 """MediaPipe Holistic on synthetic renders with exact ground truth: landmark embedding on the mesh,
 pixel accuracy by visibility, and σ calibration.
 
-    .venv/bin/python benchmarks/observe_synthetic.py DATASET... [--make N_SCENES] [--res 384] [--write] [--write-sigma]
+    .venv/bin/python benchmarks/observe_synthetic.py DATASET... [--make N_SCENES] [--res 384] [--seed 0] [--write]
+        [--write-sigma]
 
 Each DATASET is a holocap.synth dataset (``--make N`` renders N one-frame, 4-view portrait scenes into
-the first, resumably: seed 0, Cycles 8 samples, no occluders or distractors, 40 % head-and-shoulders
+the first, resumably: seed ``--seed`` (default 0), Cycles 8 samples, no occluders or distractors, 40 % head-and-shoulders
 close-up cameras so faces are large enough for the face model). The first figures in
 docs/BENCHMARKS.md are from ``--make 48 --write`` (about 40 s per frame on the 2-core machine), the
 sixth session's from ``out/synth_sigma --make 48 --res 384`` (about 20 s per frame). Scenes are split in two: even scenes **fit** (the embedding: each landmark triangulated
@@ -131,6 +132,7 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("datasets", type=Path, nargs="+")
     parser.add_argument("--make", type=int, default=0, help="render this many scenes first (holocap.synth)")
+    parser.add_argument("--seed", type=int, default=0, help="the rendered dataset's seed (other people, other views)")
     parser.add_argument("--res", type=int, default=384)
     parser.add_argument("--write", action="store_true")
     parser.add_argument("--write-sigma", action="store_true")
@@ -144,7 +146,7 @@ def main() -> None:
 
         config = SceneConfig(num_views=4, num_frames=1, resolution=args.res, samples=8, aspect="portrait",
                              distractor_probability=0.0, max_occluders=0, closeup_probability=0.4)
-        print(generate(args.datasets[0], args.make, config, seed=0))
+        print(generate(args.datasets[0], args.make, config, seed=args.seed))
     detector = MediaPipeHolistic()
     samples = [{**sample, "name": f"{dataset.name}/{sample['name']}"}
                for dataset in args.datasets for sample in detect_all(dataset, detector)]

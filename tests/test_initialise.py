@@ -34,7 +34,7 @@ def test_inverse_kinematics_recovers_a_pose_from_centred_3d_points(model, genera
 
 
 def test_the_start_orientation_is_the_exact_rigid_registration(model, generator):
-    # Half a turn and more, which a gradient descent in the orientation alone can stall short of.
+    # Turns of up to 3 rad (172°), the detector's 3D pose seen from behind.
     joints = body_joint_set()
     posed = random_params(model, 3, generator, pose_std=0.15)
     posed = posed.replace(global_orient=torch.zeros_like(posed.global_orient))
