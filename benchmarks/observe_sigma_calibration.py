@@ -5,12 +5,14 @@
 Ground truth here is a proxy: each detection is compared with the projection of the point
 triangulated (linear DLT, known Qualisys cameras) from the *other three* views. The proxy's own
 error (triangulation from noisy detections, calibration, synchronisation) is part of the measured
-error, so σ comes out somewhat pessimistic. Synthetic renders with exact ground truth
-(holocap.synth) are the intended calibration set; this script is the stand-in until they exist.
+error, so σ comes out somewhat pessimistic. The shipped model comes from synthetic renders with exact
+ground truth (``observe_synthetic.py --write-sigma``); this script checks it on real video
+(``shipped_model_all_frames``).
 
 The model is fitted on alternate blocks of 10 frames and reported on the others (RMS of the
 per-coordinate normalised error, 1 = calibrated; goal 0.8-1.25), then refitted on all frames;
-``--write`` ships that fit as src/holocap/data/observe/sigma_mediapipe_holistic.npz.
+``--write`` ships that fit instead, as src/holocap/data/observe/sigma_mediapipe_holistic.npz (the
+body's and hands' σ until the seventh session).
 Detections are cached (holocap's observe cache), so re-runs only redo the fit.
 """
 

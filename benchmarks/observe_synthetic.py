@@ -12,9 +12,14 @@ sixth session's from ``out/synth_sigma --make 48 --res 384`` (about 20 s per fra
 from the views that saw it, then ``embed_landmarks`` over frames; and the σ model), odd scenes
 **test**: ground-truth 2D landmarks are the embedded points of the true mesh, projected with the
 exact cameras; a landmark counts as occluded when the mesh vertex with the largest weight is not
-visible in that view. σ is fitted and tested on detections whose left/right swaps are undone against
-the ground truth, as the capture undoes them before weighing detections (``holocap.fit.mirror``);
-the raw detections' figure is reported beside it. ``--write`` refits the embedding on every frame and ships it as
+visible in that view, and has no 2D truth when it projects outside the frame (or behind the camera).
+σ is fitted and tested on detections whose left/right swaps are undone against the ground truth, as
+the capture undoes them before weighing detections (``holocap.fit.mirror``), and on the landmarks
+the detector found: a detection more than 30% of its region's size from the truth is a gross
+failure, whose rate is reported instead (the capture's robust loss takes those). Figures: RMS e/σ on
+the test scenes; the same pooled over 4 folds of scenes, each fold's σ fitted on the other three
+(``sigma_cross_validated``: every scene held out once); with the gross failures; on the raw
+detections. ``--write`` refits the embedding on every frame and ships it as
 src/holocap/data/landmarks/mediapipe_*.npz; ``--write-sigma`` refits the σ model on every frame and
 ships it as src/holocap/data/observe/sigma_mediapipe_holistic.npz (replacing the demo-calibrated one
 of ``benchmarks/observe_sigma_calibration.py``); with ``--sigma-sets mediapipe_face`` only those sets'
@@ -116,6 +121,49 @@ def side_corrected(sample: dict) -> tuple[dict, int]:
     return {**sample, **out}, flips
 
 
+# A detection farther than this fraction of its region's size (the body's, face's or hand's extent)
+# from the truth is a gross failure, not a localisation error.
+GROSS_FRACTION = 0.3
+CROSS_VALIDATION_FOLDS = 4
+
+
+def gross_failures(errors: np.ndarray, region_scale: np.ndarray, sigma_model: SigmaModel) -> np.ndarray:
+    """(N, L) True where a detection is more than GROSS_FRACTION of its region's size from the truth.
+
+    errors: (N, L, 2) detection − truth (NaN without either); region_scale: (N, S) pixels."""
+    with np.errstate(invalid="ignore"):
+        return np.linalg.norm(errors, axis=-1) > GROSS_FRACTION * region_scale[:, sigma_model.set_index]
+
+
+def gross_failure_rates(detector, errors: np.ndarray, region_scale: np.ndarray, detected: np.ndarray,
+                        sigma_model: SigmaModel) -> dict[str, float]:
+    """Per set, the percentage of detections with ground truth that are gross failures."""
+    gross = gross_failures(errors, region_scale, sigma_model)
+    judged = detected & np.isfinite(errors).all(-1)
+    return {name: float(100 * (gross[:, part] & judged[:, part]).sum() / max(judged[:, part].sum(), 1))
+            for (name, _), part in zip(detector.landmark_sets, detector.region_slices)}
+
+
+def cross_validated_sigma(detector, confidence: np.ndarray, region_scale: np.ndarray, errors: np.ndarray,
+                          mask: np.ndarray, scene: np.ndarray) -> dict:
+    """RMS e/σ with every view's σ from a model fitted without its scene: CROSS_VALIDATION_FOLDS folds of
+    scenes, each predicted by the model of the others; pooled over the folds, and each fold's.
+
+    confidence, mask: (N, L); region_scale: (N, S); errors: (N, L, 2); scene: (N,) scene of each view."""
+    squared = {name: [] for name, _ in detector.landmark_sets}
+    for fold in range(CROSS_VALIDATION_FOLDS):
+        held = scene % CROSS_VALIDATION_FOLDS == fold
+        model = fit_sigma_model(detector.landmark_sets, confidence[~held], region_scale[~held], errors[~held],
+                                mask[~held])
+        normalised = errors[held] / model(confidence[held], region_scale[held])[..., None]
+        for (name, _), part in zip(detector.landmark_sets, detector.region_slices):
+            use = mask[held][:, part] & np.isfinite(normalised[:, part]).all(-1)
+            squared[name].append(normalised[:, part][use] ** 2)
+    return {name: {"rms_normalised": float(np.sqrt(np.concatenate(folds).mean())),
+                   "per_fold": [float(np.sqrt(fold.mean())) if fold.size else None for fold in folds]}
+            for name, folds in squared.items()}
+
+
 def merged_sigma(shipped: SigmaModel, fitted: SigmaModel, names: list[str]) -> SigmaModel:
     """``shipped`` with the sets ``names`` taken from ``fitted`` (each set's σ from the data that
     calibrates it best: the Pose2Sim demo shows a face in 1 of 400 views, the renders in 44%)."""
@@ -199,10 +247,16 @@ def main() -> None:
         for s in group:
             gt = np.concatenate([(s["vertices"][sets[n].vertex_indices] * sets[n].weights[..., None]).sum(1)
                                  for n, _ in detector.landmark_sets])
-            pixels = s["cameras"].project(torch.as_tensor(gt)[None].expand(len(s["cameras"]), -1, -1)).pixels.numpy()
+            projection = s["cameras"].project(torch.as_tensor(gt)[None].expand(len(s["cameras"]), -1, -1))
+            pixels, depth = projection.pixels.numpy(), projection.depth.numpy()
             main = np.concatenate([sets[n].vertex_indices[np.arange(len(sets[n])), sets[n].weights.argmax(1)]
                                    for n, _ in detector.landmark_sets])
-            errors.append(np.where(s["visible"][..., None], s["mean"] - pixels, np.nan))
+            # A landmark outside the frame (or behind the camera: a close-up's feet) has no 2D truth to
+            # err from: the detector marks its own guesses outside the frame unseen, and the projection
+            # of a point near the camera plane runs to 10⁵ px.
+            size = s["cameras"].image_size.numpy()[:, None, :]
+            framed = (depth > 0) & (pixels >= -0.5).all(-1) & (pixels <= size - 0.5).all(-1)
+            errors.append(np.where((s["visible"] & framed)[..., None], s["mean"] - pixels, np.nan))
             occluded.append(~s["vertex_visible"][:, main])
         return np.concatenate(errors), np.concatenate(occluded)
 
@@ -222,21 +276,39 @@ def main() -> None:
             row[f"median_px_{label}"] = float(np.median(e[mask])) if mask.any() else None
             row[f"count_{label}"] = int(mask.sum())
         results["pixel_error"][name] = row
+    # σ describes where the detector puts a landmark it has found; a gross failure (a hand on the
+    # wrong spot, a face fitted askew) is another kind of event, which the detector's confidence does
+    # not predict and the capture's robust loss and multi-view consensus absorb. Mixed in, a handful
+    # of them decide the whole RMS: held-out RMS e/σ from 0.9 to 11 depending on which scenes they
+    # fall in (docs/BENCHMARKS.md). So σ is fitted and tested on the found landmarks, and the gross
+    # failures' rate is reported beside it.
+    inliers = lambda group, errors: detected(group) & ~gross_failures(errors, scale(group), sigma_guess)  # noqa: E731
     sigma = fit_sigma_model(detector.landmark_sets, confidence(fit_corrected), scale(fit_corrected),
-                            fit_corrected_error, detected(fit_corrected))
+                            fit_corrected_error, inliers(fit_corrected, fit_corrected_error))
     results["sigma_test_side_corrected"] = calibration_report(
+        sigma, confidence(test_corrected), scale(test_corrected), test_corrected_error,
+        inliers(test_corrected, test_corrected_error))
+    results["gross_failure_percent_test"] = gross_failure_rates(
+        detector, test_corrected_error, scale(test_corrected), detected(test_corrected), sigma_guess)
+    results["sigma_test_side_corrected_with_gross_failures"] = calibration_report(
         sigma, confidence(test_corrected), scale(test_corrected), test_corrected_error, detected(test_corrected))
     results["sigma_test_raw"] = calibration_report(sigma, confidence(test), scale(test), test_error, detected(test))
     results["sigma_shipped_before_on_test_side_corrected"] = calibration_report(
-        sigma_guess, confidence(test_corrected), scale(test_corrected), test_corrected_error, detected(test_corrected))
+        sigma_guess, confidence(test_corrected), scale(test_corrected), test_corrected_error,
+        inliers(test_corrected, test_corrected_error))
+    every = fit_corrected + test_corrected  # in the order of the errors below
+    every_error = np.concatenate([fit_corrected_error, test_corrected_error])
+    every_scene = np.repeat([scenes.index(scene_of(s)) for s in fit + test], [len(s["cameras"]) for s in fit + test])
+    results["sigma_cross_validated"] = cross_validated_sigma(
+        detector, confidence(every), scale(every), every_error, inliers(every, every_error), every_scene)
     print(json.dumps(results, indent=1))
     if args.write_sigma:  # the shipped σ model uses every frame (fit and test), as the embedding does
-        every = fit_corrected + test_corrected  # in the order of the errors below
         names = ", ".join(dataset.name for dataset in args.datasets)
-        shipped_sigma = fit_sigma_model(detector.landmark_sets, confidence(every), scale(every),
-                                        np.concatenate([fit_corrected_error, test_corrected_error]), detected(every),
+        shipped_sigma = fit_sigma_model(detector.landmark_sets, confidence(every), scale(every), every_error,
+                                        inliers(every, every_error),
                                         source=f"synthetic renders ({names}; {len(every)} frames x 4 views, "
-                                               "left/right swaps undone), benchmarks/observe_synthetic.py --write-sigma")
+                                               "left/right swaps undone, gross failures left out), "
+                                               "benchmarks/observe_synthetic.py --write-sigma")
         target = ROOT / "src" / "holocap" / "data" / "observe" / "sigma_mediapipe_holistic.npz"
         if args.sigma_sets is not None:
             shipped_sigma = merged_sigma(sigma_guess, shipped_sigma, args.sigma_sets.split(","))

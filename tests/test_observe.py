@@ -219,7 +219,7 @@ def test_packaged_sigma_model_matches_the_mediapipe_backend():
 
     detector = MediaPipeHolistic()
     model = packaged_sigma_model(detector.name, detector.landmark_sets)
-    assert model.landmark_sets == detector.landmark_sets and "Pose2Sim" in model.source
+    assert model.landmark_sets == detector.landmark_sets and "synthetic renders" in model.source
     sigma = model(np.full((1, detector.num_landmarks), 0.9), np.array([[1200.0, 200.0, 80.0, 80.0]]))
     assert np.isfinite(sigma).all() and (sigma > 0).all()
     # Without a shipped file the backend-agnostic guess is used.
