@@ -5,11 +5,13 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
+import torch
 
 from holocap.fit.mirror import (label_mirror, mirror_permutation, reading_switches, relabel_swapped_readings,
                                 swapped_world_pose)
 from holocap.model.landmarks import packaged_landmark_set
 from test_capture import synthetic_capture_problem
+from test_fit import look_at_cameras, synthetic_observations
 
 
 def test_mirror_permutation_pairs_labels_and_trades_the_hands():
@@ -53,5 +55,27 @@ def test_swapped_frames_of_a_view_are_found_and_relabelled(model, generator):
     _, swapped = relabel_swapped_readings(whole, sets, cameras.K.numpy(), reference=0)
     assert swapped[:, 2].all() and not swapped[:, [0, 1]].any()
     # Correct readings are left alone.
+    _, swapped = relabel_swapped_readings(observations, sets, cameras.K.numpy(), reference=0)
+    assert not swapped.any()
+
+
+def test_a_view_that_found_the_other_hand_is_not_turned_round(model, generator):
+    # A body standing still in its symmetric rest pose, so its own landmarks cannot tell cam2's readings
+    # apart. cam2 found only the right hand, the other views only the left: under cam2's mirrored
+    # reading its hand pairs with theirs (the mirror image of a symmetric body is the body), which
+    # must not win that reading the vote.
+    cameras = look_at_cameras([[0.0, 1.0, 3.2], [2.8, 1.2, 1.3], [-2.6, 0.9, 1.6]], target=(0.0, 0.9, 0.0))
+    sets = [packaged_landmark_set(name) for name in ("mediapipe_body", "mediapipe_left_hand", "mediapipe_right_hand")]
+    frames = 8
+    truth = model.neutral_params(frames).replace(transl=torch.tensor([[0.0, 0.9, 0.0]]).repeat(frames, 1))
+    observations = synthetic_observations(model, truth, cameras, sets, 1.0, generator)
+    with torch.no_grad():  # the detector's 3D pose: hip-centred, in each camera's axes
+
+        body = model(truth, landmark_sets=sets[:1], vertices=False).landmarks["mediapipe_body"].double()
+    hip_centred = torch.einsum("cij,flj->fcli", cameras.R, body - body[:, 23:25].mean(1, keepdim=True)).numpy()
+    visible = observations.visible.copy()
+    visible[:, 2, observations.set_slice("mediapipe_left_hand")] = False
+    visible[:, :2, observations.set_slice("mediapipe_right_hand")] = False
+    observations = replace(observations, visible=visible, world_pose=hip_centred, world_pose_labels=list(sets[0].labels))
     _, swapped = relabel_swapped_readings(observations, sets, cameras.K.numpy(), reference=0)
     assert not swapped.any()

@@ -145,8 +145,12 @@ def swapped_readings(observations: Observations, landmark_sets: list[LandmarkSet
     if count < 2:
         return swapped
     permutation = mirror_permutation(landmark_sets)
-    used = np.concatenate([np.arange(observations.shape[2])[observations.set_slice(s.name)]
-                           for s in landmark_sets if "face" not in s.name])
+    # The body's landmarks only (the first set, as throughout holocap.fit): both readings of a view
+    # then rest on the same correspondences. With the hands too, a view that found one hand pairs it
+    # with the other views' other hand under one reading only, and that reading won on the count:
+    # a correctly read side view of a synthetic sequence turned round (2,651 of 3,053 inliers vs
+    # 1,587 of 2,004; docs/BENCHMARKS.md). The face mesh would outnumber the rest.
+    used = np.arange(observations.shape[2])[observations.set_slice(landmark_sets[0].name)]
 
     def relabelled(camera: int, reading: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         pixels, visible = observations.mean[:, camera].copy(), observations.visible[:, camera].copy()
