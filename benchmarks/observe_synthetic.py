@@ -278,10 +278,10 @@ def main() -> None:
         results["pixel_error"][name] = row
     # σ describes where the detector puts a landmark it has found; a gross failure (a hand on the
     # wrong spot, a face fitted askew) is another kind of event, which the detector's confidence does
-    # not predict and the capture's robust loss and multi-view consensus absorb. Mixed in, a handful
-    # of them decide the whole RMS: held-out RMS e/σ from 0.9 to 11 depending on which scenes they
-    # fall in (docs/BENCHMARKS.md). So σ is fitted and tested on the found landmarks, and the gross
-    # failures' rate is reported beside it.
+    # not single out and the capture's robust loss and multi-view consensus absorb. Mixed in, a
+    # handful of them decide the whole RMS: held-out RMS e/σ from 0.6 to 11.5 depending on which
+    # scenes they fall in (docs/BENCHMARKS.md). So σ is fitted and tested on the found landmarks, and
+    # the gross failures' rate is reported beside it.
     inliers = lambda group, errors: detected(group) & ~gross_failures(errors, scale(group), sigma_guess)  # noqa: E731
     sigma = fit_sigma_model(detector.landmark_sets, confidence(fit_corrected), scale(fit_corrected),
                             fit_corrected_error, inliers(fit_corrected, fit_corrected_error))

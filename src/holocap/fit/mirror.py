@@ -149,7 +149,7 @@ def swapped_readings(observations: Observations, landmark_sets: list[LandmarkSet
     # then rest on the same correspondences. With the hands too, a view that found one hand pairs it
     # with the other views' other hand under one reading only, and that reading won on the count:
     # a correctly read side view of a synthetic sequence turned round (2,651 of 3,053 inliers vs
-    # 1,587 of 2,004; docs/BENCHMARKS.md). The face mesh would outnumber the rest.
+    # 1,587 of 2,004, a scratch check; docs/BENCHMARKS.md). The face mesh would outnumber the rest.
     used = np.arange(observations.shape[2])[observations.set_slice(landmark_sets[0].name)]
 
     def relabelled(camera: int, reading: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
