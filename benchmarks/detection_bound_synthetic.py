@@ -31,7 +31,6 @@ import argparse
 import json
 import os
 import tempfile
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -43,7 +42,7 @@ os.environ.setdefault("HOLOCAP_CACHE_DIR", str(REPO / ".cache"))
 from capture_synthetic import procrustes_error, rig_rotation_error, view_folders  # noqa: E402
 from holocap.camera import load_cameras_json, refine_rig, triangulate_tracks  # noqa: E402
 from holocap.fit.capture import _as_tracks, _rig_visible  # noqa: E402
-from holocap.fit.mirror import mirror_permutation, relabel_swapped_readings, swapped_world_pose  # noqa: E402
+from holocap.fit.mirror import mirror_permutation, relabel_swapped_readings, with_sides_exchanged  # noqa: E402
 from holocap.model import HumanModel, HumanParams  # noqa: E402
 from holocap.model.landmarks import packaged_landmark_set  # noqa: E402
 from holocap.observe import observe  # noqa: E402
@@ -69,17 +68,6 @@ def true_swaps(observations, cameras, truth: np.ndarray) -> np.ndarray:
 
     with np.errstate(invalid="ignore"):  # views that saw no landmark compare as not swapped
         return distance(mirror) < distance(np.arange(rows.stop - rows.start))
-
-
-def relabelled(observations, swapped: np.ndarray):
-    """The observations with the (F, C) ``swapped`` readings' sides exchanged."""
-    order = mirror_permutation([packaged_landmark_set(name) for name, _ in observations.landmark_sets])
-    arrays = {name: getattr(observations, name).copy() for name in ("mean", "sigma", "visible")}
-    for array in arrays.values():
-        array[swapped] = array[swapped][:, order]
-    world = observations.world_pose.copy()
-    world[swapped] = swapped_world_pose(world[swapped], list(observations.world_pose_labels))
-    return replace(observations, world_pose=world, **arrays)
 
 
 def triangulation_errors(observations, cameras, truth: np.ndarray) -> dict:
@@ -136,7 +124,7 @@ def main() -> None:
             reference = int(np.argmax(observations.visible.sum(axis=(0, 2))))  # as the capture chooses it
             swapped = true_swaps(observations, cameras, truth)
             _, flipped = relabel_swapped_readings(observations, sets, cameras.K.double().numpy(), reference)
-            observations = relabelled(observations, swapped)
+            observations = with_sides_exchanged(observations, sets, swapped)
             row = {"scene": scene.name, "motion": info["info"]["motion_file"],
                    "swapped_frames": swapped.sum(0).tolist(), "relabelled_frames": flipped.sum(0).tolist(),
                    "relabelled_wrongly": (flipped != swapped).sum(0).tolist()}

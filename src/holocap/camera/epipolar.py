@@ -42,7 +42,12 @@ def essential_matrix(first: np.ndarray, second: np.ndarray, K_first: np.ndarray,
         return EssentialMatrix(None, np.zeros(len(first), dtype=bool))
     return _essential_of_normalised(undistort_pixels(first, K_first, dist_first),
                                     undistort_pixels(second, K_second, dist_second),
-                                    threshold_px / (0.5 * (K_first[0, 0] + K_second[0, 0])))
+                                    _normalised_threshold(threshold_px, K_first, K_second))
+
+
+def _normalised_threshold(threshold_px: float, K_first: np.ndarray, K_second: np.ndarray) -> float:
+    """A pixel threshold in normalised image coordinates, by the mean focal length of the two views."""
+    return threshold_px / (0.5 * (K_first[0, 0] + K_second[0, 0]))
 
 
 def _essential_of_normalised(a: np.ndarray, b: np.ndarray, threshold: float) -> EssentialMatrix:
@@ -92,7 +97,7 @@ def rig_from_tracks(pixels: np.ndarray, visible: np.ndarray, K: np.ndarray, refe
             continue
         a = undistort_pixels(pixels[both, reference], K[reference], dist[reference])
         b = undistort_pixels(pixels[both, camera], K[camera], dist[camera])
-        essential = _essential_of_normalised(a, b, threshold_px / (0.5 * (K[reference][0, 0] + K[camera][0, 0])))
+        essential = _essential_of_normalised(a, b, _normalised_threshold(threshold_px, K[reference], K[camera]))
         if essential.E is None or essential.inliers.sum() < MIN_CORRESPONDENCES:
             continue
         a, b = a[essential.inliers], b[essential.inliers]

@@ -754,8 +754,9 @@ def _quality_in_chunks(span: _SpanProblem, observations: Observations, cameras: 
 def _rig_pnp_frames(frames: int) -> np.ndarray:
     """The frames whose PnP in a view other than the reference builds the initial rig: all of a short
     span, ``RIG_PNP_FRAMES`` spread evenly over a longer one. Why: those views' per-frame poses only
-    feed the rig's robust averaging (the reference view's place the body in every frame), and
-    RANSAC PnP takes 10-13 ms a frame and view on the Pose2Sim demo."""
+    feed the rig's robust averaging (the reference view's place the body in every frame), and RANSAC
+    PnP runs one frame and view at a time (with the IK's closed-form start, the Pose2Sim demo's
+    initialise stage went from 10.6-12.1 to 6.5-8.0 s, docs/BENCHMARKS.md)."""
     return np.unique(np.linspace(0, frames - 1, min(frames, RIG_PNP_FRAMES)).round().astype(int))
 
 

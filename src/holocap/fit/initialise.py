@@ -92,8 +92,9 @@ def _orientation_onto(model: HumanModel, landmark_set: LandmarkSet, initial: Hum
 
     Why closed form: with the pose held, PointFit's energy in the orientation alone is a weighted
     rigid registration of centred points, which Kabsch's method (``roma.rigid_points_registration``)
-    solves exactly; L-BFGS took 30 iterations for it (2.2 of the Pose2Sim demo's 7.3 s of IK, ending
-    at the same energy to 10⁻⁴). Frames with fewer than 3 weighted points keep their orientation.
+    solves exactly, where L-BFGS took 30 iterations of the whole model for it (with ``RIG_PNP_FRAMES``
+    of holocap.fit.capture, the Pose2Sim demo's initialise stage went from 10.6-12.1 to 6.5-8.0 s,
+    docs/BENCHMARKS.md). Frames with fewer than 3 weighted points keep their orientation.
     """
     body_frame = initial.replace(global_orient=torch.zeros_like(initial.global_orient))
     with torch.no_grad():

@@ -177,13 +177,20 @@ def relabel_swapped_readings(observations: Observations, landmark_sets: list[Lan
     """Observations with every left/right-swapped (frame, view) relabelled (2D landmarks, σ,
     visibility and 3D pose), and the (F, C) mask of those that were. K: (C, 3, 3)."""
     swapped = swapped_readings(observations, landmark_sets, K, reference)
-    if not swapped.any():
-        return observations, swapped
+    return (with_sides_exchanged(observations, landmark_sets, swapped) if swapped.any() else observations), swapped
+
+
+def with_sides_exchanged(observations: Observations, landmark_sets: list[LandmarkSet],
+                         swapped: np.ndarray) -> Observations:
+    """The observations with the (F, C) ``swapped`` readings' left and right exchanged (2D landmarks, σ,
+    visibility and 3D pose, whose depth turns round)."""
     permutation = mirror_permutation(landmark_sets)
     mean, sigma, visible = observations.mean.copy(), observations.sigma.copy(), observations.visible.copy()
     mean[swapped] = mean[swapped][:, permutation]
     sigma[swapped] = sigma[swapped][:, permutation]
     visible[swapped] = visible[swapped][:, permutation]
-    world = observations.world_pose.copy()
-    world[swapped] = swapped_world_pose(world[swapped], list(observations.world_pose_labels))
-    return replace(observations, mean=mean, sigma=sigma, visible=visible, world_pose=world), swapped
+    world = observations.world_pose
+    if world is not None:
+        world = world.copy()
+        world[swapped] = swapped_world_pose(world[swapped], list(observations.world_pose_labels))
+    return replace(observations, mean=mean, sigma=sigma, visible=visible, world_pose=world)
