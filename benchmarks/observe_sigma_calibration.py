@@ -67,7 +67,7 @@ def main() -> None:
                "uncalibrated_guess_held_out": calibration_report(guess, confidence[test], scale[test],
                                                                     error[test], mask[test]),
                # The σ model holocap ships now (docs/BENCHMARKS.md says where it was fitted), on every frame.
-               "shipped_model_all_frames": calibration_report(packaged_sigma_model(detector.name,
+               "shipped_model_all_frames": calibration_report(packaged_sigma_model(detector.sigma_name,
                                                                                    detector.landmark_sets),
                                                               confidence, scale, error, mask)}
     final = fit_sigma_model(detector.landmark_sets, confidence, scale, error, mask, source=source)

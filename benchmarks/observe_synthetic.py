@@ -37,7 +37,7 @@ import numpy as np
 import torch
 
 from holocap.camera import Cameras, triangulate_tracks
-from holocap.observe import MediaPipeHolistic, calibration_report, fit_sigma_model
+from holocap.observe import MediaPipeHolistic, calibration_report, fit_sigma_model, fit_spread_gain
 from holocap.observe.detector import FrameDetection
 from holocap.observe.embedding import embed_landmarks
 from holocap.observe.mediapipe_holistic import swap_sides
@@ -68,19 +68,24 @@ def load_frames(dataset: Path):
             yield f"{scene.name}/{frame_file.stem}", images, cameras, vertices, np.stack(visible), body_joints
 
 
+RAW_FIELDS = ("mean", "confidence", "visible", "region_scale", "spread")
+
+
 def detect_all(dataset: Path, detector: MediaPipeHolistic) -> list[dict]:
-    cache = dataset / "observe_mediapipe_detections.npz"
+    cache = dataset / ("observe_mediapipe_mirror_average_detections.npz" if detector.mirror_average
+                       else "observe_mediapipe_detections.npz")
     samples = []
     tracker = detector.open_track(video=False)
     stored = dict(np.load(cache, allow_pickle=False)) if cache.exists() else {}
     for name, images, cameras, vertices, visible, body_joints in load_frames(dataset):
         key = name.replace("/", "__")
         if f"{key}__mean" in stored:
-            arrays = {k: stored[f"{key}__{k}"] for k in ("mean", "confidence", "visible", "region_scale")}
+            arrays = {k: stored[f"{key}__{k}"] for k in RAW_FIELDS if f"{key}__{k}" in stored}
+            # Detections cached before the spread existed had one reading only.
+            arrays.setdefault("spread", np.full(arrays["confidence"].shape, np.nan, np.float32))
         else:
             detections = [tracker(image) for image in images]
-            arrays = {k: np.stack([getattr(d, k) for d in detections]) for k in ("mean", "confidence", "visible",
-                                                                                  "region_scale")}
+            arrays = {k: np.stack([getattr(d, k) for d in detections]) for k in RAW_FIELDS}
             stored.update({f"{key}__{k}": v for k, v in arrays.items()})
             np.savez(cache, **stored)
         samples.append({"name": name, "cameras": cameras, "vertices": vertices, "vertex_visible": visible,
@@ -106,11 +111,11 @@ def side_corrected(sample: dict) -> tuple[dict, int]:
     joints = sample["body_joints"][[names.index(MEDIAPIPE_TO_JOINT[i]) for i in index]]
     cameras = sample["cameras"]
     truth = cameras.project(torch.as_tensor(joints)[None].expand(len(cameras), -1, -1)).pixels.numpy()
-    out = {k: v.copy() for k, v in sample.items() if k in ("mean", "confidence", "visible", "region_scale")}
+    out = {k: v.copy() for k, v in sample.items() if k in RAW_FIELDS}
     flips = 0
     for c in range(len(cameras)):
         detection = FrameDetection(out["mean"][c], out["confidence"][c], out["visible"][c], out["region_scale"][c],
-                                   np.zeros((33, 3), np.float32))
+                                   np.zeros((33, 3), np.float32), out["spread"][c])
         swapped = swap_sides(detection)
         straight = np.nansum(np.linalg.norm(detection.mean[index] - truth[c], axis=-1))
         crossed = np.nansum(np.linalg.norm(swapped.mean[index] - truth[c], axis=-1))
@@ -144,24 +149,50 @@ def gross_failure_rates(detector, errors: np.ndarray, region_scale: np.ndarray, 
             for (name, _), part in zip(detector.landmark_sets, detector.region_slices)}
 
 
-def cross_validated_sigma(detector, confidence: np.ndarray, region_scale: np.ndarray, errors: np.ndarray,
-                          mask: np.ndarray, scene: np.ndarray) -> dict:
-    """RMS e/σ with every view's σ from a model fitted without its scene: CROSS_VALIDATION_FOLDS folds of
-    scenes, each predicted by the model of the others; pooled over the folds, and each fold's.
+def fitted_sigma(detector, confidence: np.ndarray, region_scale: np.ndarray, spread: np.ndarray, errors: np.ndarray,
+                 inliers: np.ndarray, source: str = "fitted") -> SigmaModel:
+    """σ fitted on the landmarks found (``inliers``: gross failures left out); where the detections
+    carry a spread (two readings of each frame), its gain is then fitted on the same landmarks
+    (``fit_spread_gain``).
 
-    confidence, mask: (N, L); region_scale: (N, S); errors: (N, L, 2); scene: (N,) scene of each view."""
-    squared = {name: [] for name, _ in detector.landmark_sets}
+    Why on the found landmarks, not on every detection: fitted on every detection, the Gaussian
+    likelihood covers the gross failures (hundreds of σ off, even where the two readings agree) by
+    inflating σ of every found landmark 2-4x (held-out RMS e/σ 0.2-0.6 on them; docs/OBSERVE.md),
+    which weakens the detections against the priors; the capture's robust loss takes the gross
+    failures instead.
+
+    confidence, spread, inliers: (N, L); region_scale: (N, S); errors: (N, L, 2)."""
+    model = fit_sigma_model(detector.landmark_sets, confidence, region_scale, errors, inliers, source=source)
+    if np.isfinite(spread).any():
+        model = fit_spread_gain(model, confidence, region_scale, spread, errors, inliers)
+    return model
+
+
+def cross_validated_sigma(detector, confidence: np.ndarray, region_scale: np.ndarray, spread: np.ndarray,
+                          errors: np.ndarray, inliers: np.ndarray, detected: np.ndarray, scene: np.ndarray) -> dict:
+    """RMS e/σ with every view's σ from a model fitted without its scene: CROSS_VALIDATION_FOLDS folds of
+    scenes, each predicted by the model of the others; pooled over the folds, and each fold's; on the
+    found landmarks (``inliers``) and on every detection (``detected``, gross failures in).
+
+    confidence, spread, inliers, detected: (N, L); region_scale: (N, S); errors: (N, L, 2); scene: (N,)
+    scene of each view."""
+    squared = {(name, kind): [] for name, _ in detector.landmark_sets for kind in ("found", "all")}
     for fold in range(CROSS_VALIDATION_FOLDS):
         held = scene % CROSS_VALIDATION_FOLDS == fold
-        model = fit_sigma_model(detector.landmark_sets, confidence[~held], region_scale[~held], errors[~held],
-                                mask[~held])
-        normalised = errors[held] / model(confidence[held], region_scale[held])[..., None]
+        model = fitted_sigma(detector, confidence[~held], region_scale[~held], spread[~held], errors[~held],
+                             inliers[~held])
+        normalised = errors[held] / model(confidence[held], region_scale[held], spread[held])[..., None]
         for (name, _), part in zip(detector.landmark_sets, detector.region_slices):
-            use = mask[held][:, part] & np.isfinite(normalised[:, part]).all(-1)
-            squared[name].append(normalised[:, part][use] ** 2)
-    return {name: {"rms_normalised": float(np.sqrt(np.concatenate(folds).mean())),
-                   "per_fold": [float(np.sqrt(fold.mean())) if fold.size else None for fold in folds]}
-            for name, folds in squared.items()}
+            for kind, mask in (("found", inliers), ("all", detected)):
+                use = mask[held][:, part] & np.isfinite(normalised[:, part]).all(-1)
+                squared[name, kind].append(normalised[:, part][use] ** 2)
+
+    def summary(folds):
+        return {"rms_normalised": float(np.sqrt(np.concatenate(folds).mean())),
+                "per_fold": [float(np.sqrt(fold.mean())) if fold.size else None for fold in folds]}
+
+    return {name: {**summary(squared[name, "found"]), "with_gross_failures": summary(squared[name, "all"])}
+            for name, _ in detector.landmark_sets}
 
 
 def merged_sigma(shipped: SigmaModel, fitted: SigmaModel, names: list[str]) -> SigmaModel:
@@ -173,7 +204,8 @@ def merged_sigma(shipped: SigmaModel, fitted: SigmaModel, names: list[str]) -> S
     replaced = np.isin(np.array(set_names), names)
     return SigmaModel(shipped.landmark_sets, np.where(replaced[shipped.set_index], fitted.log_scale, shipped.log_scale),
                       np.where(replaced, fitted.slope, shipped.slope), shipped.min_sigma,
-                      f"{', '.join(names)}: {fitted.source}; the other sets: {shipped.source}")
+                      f"{', '.join(names)}: {fitted.source}; the other sets: {shipped.source}",
+                      np.where(replaced, fitted.spread_gain, shipped.spread_gain))
 
 
 def main() -> None:
@@ -184,6 +216,9 @@ def main() -> None:
     parser.add_argument("--res", type=int, default=384)
     parser.add_argument("--write", action="store_true")
     parser.add_argument("--write-sigma", action="store_true")
+    parser.add_argument("--mirror-average", action="store_true",
+                        help="read every image mirrored too and average (MediaPipeHolistic(mirror_average=True)); "
+                             "σ then grows with the two readings' spread")
     parser.add_argument("--sigma-sets", default=None,
                         help="comma-separated sets whose σ --write-sigma replaces (default: all); the others keep "
                              "the shipped model's")
@@ -195,7 +230,7 @@ def main() -> None:
         config = SceneConfig(num_views=4, num_frames=1, resolution=args.res, samples=8, aspect="portrait",
                              distractor_probability=0.0, max_occluders=0, closeup_probability=0.4)
         print(generate(args.datasets[0], args.make, config, seed=args.seed))
-    detector = MediaPipeHolistic()
+    detector = MediaPipeHolistic(mirror_average=args.mirror_average)
     samples = [{**sample, "name": f"{dataset.name}/{sample['name']}"}
                for dataset in args.datasets for sample in detect_all(dataset, detector)]
     if len(samples) < 4:
@@ -206,7 +241,7 @@ def main() -> None:
     scenes = sorted({scene_of(s) for s in samples})
     fit = [s for s in samples if scenes.index(scene_of(s)) % 2 == 0]
     test = [s for s in samples if scenes.index(scene_of(s)) % 2 == 1]
-    sigma_guess = packaged_sigma_model(detector.name, detector.landmark_sets)
+    sigma_guess = packaged_sigma_model(detector.sigma_name, detector.landmark_sets)
 
     corrected = {id(s): side_corrected(s) for s in samples}
     flips = sum(flipped for _, flipped in corrected.values())
@@ -272,7 +307,8 @@ def main() -> None:
         e = np.linalg.norm(test_error[:, part], axis=-1)
         d = detected(test)[:, part]
         row = {"detected_fraction": float(d.mean())}
-        for label, mask in (("visible", d & ~test_occluded[:, part]), ("occluded", d & test_occluded[:, part])):
+        judged = d & np.isfinite(e)   # a landmark outside the frame has no 2D truth
+        for label, mask in (("visible", judged & ~test_occluded[:, part]), ("occluded", judged & test_occluded[:, part])):
             row[f"median_px_{label}"] = float(np.median(e[mask])) if mask.any() else None
             row[f"count_{label}"] = int(mask.sum())
         results["pixel_error"][name] = row
@@ -283,33 +319,40 @@ def main() -> None:
     # scenes they fall in (docs/BENCHMARKS.md). So σ is fitted and tested on the found landmarks, and
     # the gross failures' rate is reported beside it.
     inliers = lambda group, errors: detected(group) & ~gross_failures(errors, scale(group), sigma_guess)  # noqa: E731
-    sigma = fit_sigma_model(detector.landmark_sets, confidence(fit_corrected), scale(fit_corrected),
-                            fit_corrected_error, inliers(fit_corrected, fit_corrected_error))
-    results["sigma_test_side_corrected"] = calibration_report(
-        sigma, confidence(test_corrected), scale(test_corrected), test_corrected_error,
-        inliers(test_corrected, test_corrected_error))
+    spread = lambda group: np.concatenate([s["spread"] for s in group])  # noqa: E731
+    sigma = fitted_sigma(detector, confidence(fit_corrected), scale(fit_corrected), spread(fit_corrected),
+                         fit_corrected_error, inliers(fit_corrected, fit_corrected_error))
+    results["sigma_model_test"] = {"slope": sigma.slope.tolist(), "spread_gain": sigma.spread_gain.tolist()}
+
+    def report(model, group, errors, mask):
+        return calibration_report(model, confidence(group), scale(group), errors, mask, spread(group))
+
+    results["sigma_test_side_corrected"] = report(sigma, test_corrected, test_corrected_error,
+                                                  inliers(test_corrected, test_corrected_error))
     results["gross_failure_percent_test"] = gross_failure_rates(
         detector, test_corrected_error, scale(test_corrected), detected(test_corrected), sigma_guess)
-    results["sigma_test_side_corrected_with_gross_failures"] = calibration_report(
-        sigma, confidence(test_corrected), scale(test_corrected), test_corrected_error, detected(test_corrected))
-    results["sigma_test_raw"] = calibration_report(sigma, confidence(test), scale(test), test_error, detected(test))
-    results["sigma_shipped_before_on_test_side_corrected"] = calibration_report(
-        sigma_guess, confidence(test_corrected), scale(test_corrected), test_corrected_error,
-        inliers(test_corrected, test_corrected_error))
+    results["sigma_test_side_corrected_with_gross_failures"] = report(sigma, test_corrected, test_corrected_error,
+                                                                      detected(test_corrected))
+    results["sigma_test_raw"] = report(sigma, test, test_error, detected(test))
+    results["sigma_shipped_before_on_test_side_corrected"] = report(sigma_guess, test_corrected, test_corrected_error,
+                                                                    inliers(test_corrected, test_corrected_error))
     every = fit_corrected + test_corrected  # in the order of the errors below
     every_error = np.concatenate([fit_corrected_error, test_corrected_error])
     every_scene = np.repeat([scenes.index(scene_of(s)) for s in fit + test], [len(s["cameras"]) for s in fit + test])
     results["sigma_cross_validated"] = cross_validated_sigma(
-        detector, confidence(every), scale(every), every_error, inliers(every, every_error), every_scene)
+        detector, confidence(every), scale(every), spread(every), every_error, inliers(every, every_error),
+        detected(every), every_scene)
     print(json.dumps(results, indent=1))
     if args.write_sigma:  # the shipped σ model uses every frame (fit and test), as the embedding does
         names = ", ".join(dataset.name for dataset in args.datasets)
-        shipped_sigma = fit_sigma_model(detector.landmark_sets, confidence(every), scale(every), every_error,
-                                        inliers(every, every_error),
-                                        source=f"synthetic renders ({names}; {len(every)} frames x 4 views, "
-                                               "left/right swaps undone, gross failures left out), "
-                                               "benchmarks/observe_synthetic.py --write-sigma")
-        target = ROOT / "src" / "holocap" / "data" / "observe" / "sigma_mediapipe_holistic.npz"
+        shipped_sigma = fitted_sigma(detector, confidence(every), scale(every), spread(every), every_error,
+                                     inliers(every, every_error),
+                                     source=f"synthetic renders ({names}; {len(every)} frames x 4 views, "
+                                            "left/right swaps undone, gross failures left out"
+                                            + (", mirror-averaged, with the spread" if detector.mirror_average else "")
+                                            + "), benchmarks/observe_synthetic.py --write-sigma"
+                                            + (" --mirror-average" if detector.mirror_average else ""))
+        target = ROOT / "src" / "holocap" / "data" / "observe" / f"sigma_{detector.sigma_name}.npz"
         if args.sigma_sets is not None:
             shipped_sigma = merged_sigma(sigma_guess, shipped_sigma, args.sigma_sets.split(","))
         shipped_sigma.save(target)

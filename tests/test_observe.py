@@ -107,6 +107,13 @@ def test_cache_skips_detection_and_an_interrupted_run_resumes(tmp_path):
     again = BrightSpotDetector()
     observe([video], again, cache_dir=tmp_path / "cache")
     assert again.calls == 0
+    # A chunk that no longer reads (damaged, or written by an older holocap) is detected again,
+    # though the camera was complete: its frames are not silently lost.
+    chunk = sorted((tmp_path / "cache").rglob("chunk_*.npz"))[1]
+    chunk.write_bytes(b"not an npz")
+    repaired = BrightSpotDetector()
+    recovered, _ = observe([video], repaired, cache_dir=tmp_path / "cache")
+    assert repaired.calls == 50 - 20 and recovered.visible.sum() == observations.visible.sum()
     # A copy of the same content hits the same cache; another range does not.
     (tmp_path / "copy.avi").write_bytes(video.read_bytes())
     copy = BrightSpotDetector()
@@ -198,6 +205,35 @@ def test_sigma_model_fit_is_calibrated_and_round_trips(tmp_path):
     assert loaded.source == "test"
 
 
+def test_spread_gain_is_recovered_and_grows_sigma_where_two_readings_disagree(tmp_path):
+    from holocap.observe import fit_spread_gain
+
+    rng = np.random.default_rng(1)
+    sets = [("a", 4), ("b", 2)]
+    base = SigmaModel(sets, np.log(np.full(6, 0.01)), np.zeros(2))
+    truth = SigmaModel(sets, base.log_scale, base.slope, spread_gain=np.array([0.8, 2.0]))
+    samples = 6000
+    confidence = np.ones((samples, 6))
+    scale = np.full((samples, 2), 300.0)          # base σ = 3 px
+    # Most readings agree to within a pixel; a few fall far apart, and err as much.
+    spread = np.where(rng.random((samples, 6)) < 0.05, rng.uniform(20, 80, (samples, 6)), rng.uniform(0, 1, (samples, 6)))
+    spread[rng.random((samples, 6)) < 0.1] = np.nan   # one reading only: base σ
+    sigma = truth(confidence, scale, spread)
+    assert np.allclose(sigma[np.isnan(spread)], 3.0) and (sigma[spread > 20] > 15).all()
+    error = rng.normal(size=(samples, 6, 2)) * sigma[..., None]
+    fitted = fit_spread_gain(base, confidence, scale, spread, error, np.ones((samples, 6), bool))
+    np.testing.assert_allclose(fitted.spread_gain, truth.spread_gain, rtol=0.1)
+    np.testing.assert_allclose(fitted.log_scale, base.log_scale, atol=0.05)
+    # σ without the spread would be far too small where the readings disagree.
+    far = spread > 20
+    naive = (error[far] / base(confidence, scale)[far][:, None]) ** 2
+    assert np.sqrt(naive.mean()) > 4
+    report = calibration_report(fitted, confidence, scale, error, np.ones((samples, 6), bool), spread)
+    assert all(0.95 < report[name]["rms_normalised"] < 1.05 for name in ("a", "b"))
+    fitted.save(tmp_path / "s.npz")
+    np.testing.assert_allclose(SigmaModel.load(tmp_path / "s.npz").spread_gain, fitted.spread_gain)
+
+
 def test_cli_observe_writes_observations_and_reports_bad_input(tmp_path, monkeypatch):
     from holocap.cli import app
 
@@ -218,7 +254,7 @@ def test_packaged_sigma_model_matches_the_mediapipe_backend():
     from holocap.observe import MediaPipeHolistic, packaged_sigma_model
 
     detector = MediaPipeHolistic()
-    model = packaged_sigma_model(detector.name, detector.landmark_sets)
+    model = packaged_sigma_model(detector.sigma_name, detector.landmark_sets)
     assert model.landmark_sets == detector.landmark_sets and "synthetic renders" in model.source
     sigma = model(np.full((1, detector.num_landmarks), 0.9), np.array([[1200.0, 200.0, 80.0, 80.0]]))
     assert np.isfinite(sigma).all() and (sigma > 0).all()

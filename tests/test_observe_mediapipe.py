@@ -95,3 +95,67 @@ def test_shipped_embedding_matches_the_detector_sets_and_the_mesh(model):
     # The subject's left is +x in the model frame; the nose is above the shoulders, ankles near the floor.
     assert body[11, 0] > body[12, 0] and body[15, 0] > body[16, 0]
     assert body[0, 1] > body[11, 1] > body[23, 1] > body[27, 1]
+
+
+def test_the_face_mirror_pairs_the_sides_and_keeps_the_midline():
+    from holocap.observe.mediapipe_holistic import face_mirror
+
+    mirror = face_mirror()
+    np.testing.assert_array_equal(mirror[mirror], np.arange(478))
+    # MediaPipe's well-known pairs: eye corners, mouth corners, cheeks, iris centres.
+    for a, b in ((33, 263), (133, 362), (61, 291), (234, 454), (468, 473)):
+        assert mirror[a] == b and mirror[b] == a
+    for midline in (1, 4, 10, 152, 168):   # nose tip, nose, forehead, chin, between the eyes
+        assert mirror[midline] == midline
+
+
+def test_a_mirrored_reading_comes_back_to_the_frame_and_the_subjects_sides():
+    from holocap.observe.mediapipe_holistic import (FACE, face_mirror, mirror_averaged, read_back_mirrored,
+                                                     swap_sides)
+
+    rng = np.random.default_rng(0)
+    detector = MediaPipeHolistic()
+    width = 640
+    truth = detector.empty()
+    truth.mean[:] = rng.uniform(0, width - 1, (553, 2))
+    truth.visible[:], truth.confidence[:] = True, 0.9
+    truth.region_scale[:] = (500, 100, 40, 30)
+    truth.world[:] = rng.normal(size=(33, 3))
+    # What MediaPipe would report on image[:, ::-1]: mirrored pixels, the sides exchanged.
+    mirrored = swap_sides(truth)
+    mirrored.mean[FACE] = mirrored.mean[FACE][face_mirror()]
+    mirrored.mean[:, 0] = width - 1 - mirrored.mean[:, 0]
+    mirrored.world[:, 0] *= -1
+    back = read_back_mirrored(mirrored, width)
+    np.testing.assert_allclose(back.mean, truth.mean, atol=1e-3)
+    np.testing.assert_allclose(back.world, truth.world, atol=1e-6)
+    np.testing.assert_array_equal(back.region_scale, truth.region_scale)
+    # Averaged: where they agree the spread is 0; a reading 30 px off shows as a spread of 30;
+    # a landmark one reading missed keeps the other's, with no spread.
+    back.mean[100] += (30, 0)
+    back.visible[200] = False
+    truth.visible[300] = False
+    averaged = mirror_averaged(truth, back)
+    assert averaged.spread[0] == 0 and abs(averaged.spread[100] - 30) < 1e-3 and np.isnan(averaged.spread[200])
+    np.testing.assert_allclose(averaged.mean[100], truth.mean[100] + (15, 0), atol=1e-3)
+    np.testing.assert_array_equal(averaged.mean[200], truth.mean[200])
+    assert averaged.visible[200] and averaged.visible[300] and np.isnan(averaged.spread[300])
+    np.testing.assert_array_equal(averaged.mean[300], back.mean[300])
+    # A second reading labelled the other way round is turned to the first's sides before averaging.
+    np.testing.assert_allclose(mirror_averaged(truth, swap_sides(back)).mean, averaged.mean, atol=1e-3)
+
+
+def test_mirror_averaging_on_the_demo_agrees_with_the_plain_reading(tmp_path):
+    videos = shared_path("data", "pose2sim_demo", "videos")
+    plain, _ = observe([videos / "cam01.mp4"], MediaPipeHolistic(), stop=3, cache_dir=tmp_path / "cache")
+    averaged, report = observe([videos / "cam01.mp4"], MediaPipeHolistic(mirror_average=True), stop=3,
+                               cache_dir=tmp_path / "cache")
+    spread = report.raw["spread"][:, 0, BODY]
+    seen = plain.visible[:, 0, BODY] & averaged.visible[:, 0, BODY]
+    height = np.ptp(plain.mean[:, 0, BODY, 1][seen])
+    # The mirrored reading lands on the same body: its spread and its pull on the mean are a small
+    # part of the body's size (a wrong permutation or a missed side exchange would be ~30 %).
+    assert np.nanmedian(spread[seen]) < 0.02 * height
+    shift = np.linalg.norm(averaged.mean[:, 0, BODY] - plain.mean[:, 0, BODY], axis=-1)[seen]
+    assert np.median(shift) < 0.01 * height
+    assert "mirror_average" in averaged.detector

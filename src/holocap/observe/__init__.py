@@ -13,8 +13,9 @@ from holocap.observe.detector import FrameDetection, LandmarkDetector, Tracker
 from holocap.observe.mediapipe_holistic import MediaPipeHolistic
 from holocap.observe.observations import Observations, ObservationsError
 from holocap.observe.pipeline import CameraReport, ObserveReport, observe
-from holocap.observe.sigma import SigmaModel, SigmaModelError, calibration_report, fit_sigma_model, packaged_sigma_model
+from holocap.observe.sigma import (SigmaModel, SigmaModelError, calibration_report, fit_sigma_model, fit_spread_gain,
+                                   packaged_sigma_model)
 
 __all__ = ["CameraReport", "FrameDetection", "LandmarkDetector", "MediaPipeHolistic", "ObserveReport", "Observations",
            "ObservationsError", "SigmaModel", "SigmaModelError", "Tracker", "calibration_report", "fit_sigma_model",
-           "observe", "packaged_sigma_model"]
+           "fit_spread_gain", "observe", "packaged_sigma_model"]

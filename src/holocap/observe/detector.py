@@ -28,6 +28,9 @@ class FrameDetection:
         region_scale: (R,) float32 pixels, the size of each region (landmark set) in the frame;
             NaN where the region was not detected.
         world: (W, 3) float32 metres, the detector's 3D body pose; NaN where not seen.
+        spread: (L,) float32 pixels, how far apart two readings of the landmark fell (a detector
+            that also reads the mirrored frame, ``MediaPipeHolistic(mirror_average=True)``);
+            NaN where there is no second reading.
     """
 
     mean: np.ndarray
@@ -35,13 +38,14 @@ class FrameDetection:
     visible: np.ndarray
     region_scale: np.ndarray
     world: np.ndarray
+    spread: np.ndarray
 
     @classmethod
     def empty(cls, landmarks: int, regions: int, world_points: int) -> "FrameDetection":
         """A frame where nothing was seen."""
         return cls(np.full((landmarks, 2), np.nan, np.float32), np.zeros(landmarks, np.float32),
                    np.zeros(landmarks, bool), np.full(regions, np.nan, np.float32),
-                   np.full((world_points, 3), np.nan, np.float32))
+                   np.full((world_points, 3), np.nan, np.float32), np.full(landmarks, np.nan, np.float32))
 
 
 class Tracker(ABC):
@@ -93,6 +97,13 @@ class LandmarkDetector(ABC):
     def identifier(self) -> str:
         """``name/version`` plus any option that changes the output; used in cache keys."""
         return f"{self.name}/{self.version}"
+
+    @property
+    def sigma_name(self) -> str:
+        """The name of the shipped σ model that fits this detector's outputs
+        (``holocap/data/observe/sigma_<sigma_name>.npz``): options that change how its detections
+        err need a σ of their own."""
+        return self.name
 
     @abstractmethod
     def open_track(self, video: bool = True) -> Tracker:

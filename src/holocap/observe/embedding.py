@@ -75,7 +75,7 @@ def embed_detector(detector, samples, sigma_model=None, min_views: int = 2, cand
     from holocap.observe.sigma import packaged_sigma_model
 
     if sigma_model is None:
-        sigma_model = packaged_sigma_model(detector.name, detector.landmark_sets)
+        sigma_model = packaged_sigma_model(detector.sigma_name, detector.landmark_sets)
     all_vertices, all_targets, all_valid = [], [], []
     trackers: list = []
     try:
@@ -85,7 +85,7 @@ def embed_detector(detector, samples, sigma_model=None, min_views: int = 2, cand
             detections = [tracker(image) for tracker, image in zip(trackers, images)]
             pixels = np.stack([d.mean for d in detections])
             visible = np.stack([d.visible for d in detections])
-            sigma = np.stack([sigma_model(d.confidence, d.region_scale) for d in detections])
+            sigma = np.stack([sigma_model(d.confidence, d.region_scale, d.spread) for d in detections])
             # Every view kept (no outlier rejection): the embedding fit is robust across frames itself.
             points, _, used = triangulate_tracks(cameras, pixels.swapaxes(0, 1), visible.T,
                                                  np.maximum(np.nan_to_num(sigma, nan=1.0), 1e-3).T,

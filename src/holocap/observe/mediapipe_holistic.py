@@ -22,6 +22,13 @@ downloaded at run time), so it is the only one accepted.
   (``FLIP_RATIO``) gets its body pairs, world pose and hands swapped back. This keeps a track
   consistent with its first frame; a view labelled mirror-wrong from its first frame needs the
   multi-view fit to notice.
+- **Mirror averaging** (``mirror_average=True``, test-time augmentation): every frame is also
+  read mirrored (its own tracker, so tracking stays consistent), the mirrored reading is mapped
+  back to the frame's pixels and the subject's sides (``read_back_mirrored``: body pairs and hands
+  exchanged, face landmarks through ``face_mirror()``) and the two are averaged. Their distance,
+  ``FrameDetection.spread``, says how much the detector can be trusted on that landmark: σ grows
+  with it (``holocap.observe.sigma``), most where one reading failed grossly. Twice the detection
+  time; figures in docs/OBSERVE.md.
 - **Confidence**: body landmarks carry MediaPipe's visibility. Face and hand landmarks carry
   none, so they get the mean visibility of the body landmarks of that region (face: nose, eyes,
   ears, mouth; hand: wrist, pinky, index, thumb of that side).
@@ -29,8 +36,14 @@ downloaded at run time), so it is the only one accepted.
 
 from __future__ import annotations
 
+import functools
+import os
+from importlib import resources
+from pathlib import Path
+
 import numpy as np
 
+from holocap.npzfile import read_npz, write_npz_atomic
 from holocap.observe.detector import FrameDetection, LandmarkDetector, Tracker
 
 BODY_LABELS = (
@@ -63,6 +76,8 @@ for _a, _b in BODY_PAIRS:
 FLIP_RATIO = 0.5
 # Body landmarks whose visibility is below this are reported as not seen.
 MIN_VISIBILITY = 0.1
+FACE_MIRROR_FORMAT = "holocap.landmark_mirror"
+FACE_MIRROR_VERSION = 1
 
 
 def set_labels(set_name: str) -> tuple[str, ...]:
@@ -95,6 +110,8 @@ class MediaPipeHolistic(LandmarkDetector):
             the full-resolution frame; face and hand crops are then cut from full resolution).
         redetect_below: body median visibility under which a frame is also detected afresh.
         smooth: MediaPipe's temporal landmark smoothing in video mode.
+        mirror_average: also read every frame mirrored and average the two readings, recording
+            their distance as ``spread`` (module docstring); twice the detection time.
     """
 
     name = "mediapipe_holistic"
@@ -103,8 +120,10 @@ class MediaPipeHolistic(LandmarkDetector):
     world_pose_labels = list(BODY_LABELS)
 
     def __init__(self, max_side: int | None = None, redetect_below: float = 0.5, smooth: bool = True,
-                 min_detection_confidence: float = 0.5, min_tracking_confidence: float = 0.5) -> None:
+                 min_detection_confidence: float = 0.5, min_tracking_confidence: float = 0.5,
+                 mirror_average: bool = False) -> None:
         self.max_side = max_side
+        self.mirror_average = mirror_average
         self.redetect_below = redetect_below
         self.smooth = smooth
         self.min_detection_confidence = min_detection_confidence
@@ -113,7 +132,13 @@ class MediaPipeHolistic(LandmarkDetector):
     @property
     def identifier(self) -> str:
         return (f"{self.name}/{self.version}/max_side={self.max_side}/redetect={self.redetect_below}/"
-                f"smooth={self.smooth}/det={self.min_detection_confidence}/track={self.min_tracking_confidence}")
+                f"smooth={self.smooth}/det={self.min_detection_confidence}/track={self.min_tracking_confidence}"
+                + ("/mirror_average" if self.mirror_average else ""))
+
+    @property
+    def sigma_name(self) -> str:
+        # Averaged readings err less, and their spread enters σ: they have a σ model of their own.
+        return f"{self.name}_mirror_average" if self.mirror_average else self.name
 
     @staticmethod
     def set_labels(set_name: str) -> tuple[str, ...]:
@@ -173,12 +198,87 @@ class MediaPipeHolistic(LandmarkDetector):
         return []
 
 
+def _side_order(face: np.ndarray) -> np.ndarray:
+    """(553,) the landmark order that exchanges the subject's sides: body pairs and hands swapped,
+    the face's (478,) landmarks taken in the order ``face``."""
+    return np.concatenate([BODY_MIRROR, FACE.start + face, np.arange(RIGHT_HAND.start, RIGHT_HAND.stop),
+                           np.arange(LEFT_HAND.start, LEFT_HAND.stop)])
+
+
+def _reordered(detection: FrameDetection, order: np.ndarray, mean: np.ndarray, world: np.ndarray) -> FrameDetection:
+    return FrameDetection(mean[order], detection.confidence[order], detection.visible[order],
+                          detection.region_scale[[0, 1, 3, 2]], world[BODY_MIRROR], detection.spread[order])
+
+
 def swap_sides(detection: FrameDetection) -> FrameDetection:
-    """The same detection with the subject's left and right exchanged (body pairs, world pose, hands)."""
-    order = np.concatenate([BODY_MIRROR, np.arange(FACE.start, FACE.stop), np.arange(RIGHT_HAND.start, RIGHT_HAND.stop),
-                            np.arange(LEFT_HAND.start, LEFT_HAND.stop)])
-    return FrameDetection(detection.mean[order], detection.confidence[order], detection.visible[order],
-                          detection.region_scale[[0, 1, 3, 2]], detection.world[BODY_MIRROR])
+    """The same detection with the subject's left and right exchanged (body pairs, world pose, hands);
+    the face keeps its landmarks, which MediaPipe places by the face's own geometry."""
+    return _reordered(detection, _side_order(np.arange(NUM_FACE)), detection.mean, detection.world)
+
+
+@functools.cache
+def face_mirror() -> np.ndarray:
+    """(478,) int64: the face landmark at the mirror image of each (an involution; shipped as
+    holocap/data/observe/mediapipe_face_mirror.npz, made by benchmarks/mediapipe_face_mirror.py)."""
+    resource = resources.files("holocap") / "data" / "observe" / "mediapipe_face_mirror.npz"
+    with resources.as_file(resource) as path:
+        arrays = read_npz(Path(path), FACE_MIRROR_FORMAT, FACE_MIRROR_VERSION, ValueError)
+    permutation = np.asarray(arrays["permutation"], np.int64)
+    if permutation.shape != (NUM_FACE,) or not (permutation[permutation] == np.arange(NUM_FACE)).all():
+        raise ValueError(f"{resource}: field 'permutation' must be a ({NUM_FACE},) involution")
+    return permutation
+
+
+def save_face_mirror(path: str | os.PathLike, permutation: np.ndarray, source: str) -> None:
+    write_npz_atomic(Path(path), {"format": np.array(FACE_MIRROR_FORMAT), "version": np.array(FACE_MIRROR_VERSION),
+                                  "permutation": np.asarray(permutation, np.int64), "source": np.array(source)})
+
+
+def read_back_mirrored(detection: FrameDetection, width: int) -> FrameDetection:
+    """A reading of the mirrored frame (``image[:, ::-1]``, ``width`` pixels wide) in the frame's own
+    pixels and the subject's own sides: what MediaPipe calls the left of a mirrored person is the
+    person's right, and face landmarks trade places with their mirror images."""
+    mean = detection.mean.copy()
+    mean[:, 0] = width - 1 - mean[:, 0]
+    world = detection.world * np.array([-1.0, 1.0, 1.0], np.float32)  # camera-aligned axes, x to the right
+    return _reordered(detection, _side_order(face_mirror()), mean, world)
+
+
+def mirror_averaged(straight: FrameDetection, mirrored: FrameDetection) -> FrameDetection:
+    """The mean of two readings of a frame (the frame's own and its mirror image's, read back),
+    with their distance in ``spread`` where both saw a landmark; where one did, its reading alone
+    (spread NaN). The mirrored reading takes the straight one's left/right labelling first: the
+    two may disagree on sides as a track does between frames.
+
+    Why the landmarks only one reading found are kept: on the demo, the hands the mirrored reading
+    alone found (5-14 more frames per camera and hand) took the rig's focal error from -5% to -2%;
+    on the renders they raised the hands' gross failures from 9-10% to 12-15% and still improved
+    the capture. Keeping the straight reading's landmarks only left the focal error at -5.6%
+    (docs/OBSERVE.md, "Mirror averaging")."""
+    if np.isfinite(straight.region_scale[0]) and np.isfinite(mirrored.region_scale[0]) \
+            and is_side_flip(straight.mean[BODY], mirrored.mean[BODY]):
+        mirrored = swap_sides(mirrored)
+    both = straight.visible & mirrored.visible
+    only_mirrored = mirrored.visible & ~straight.visible
+
+    def pick(a: np.ndarray, b: np.ndarray, average: np.ndarray, mask: np.ndarray, alone: np.ndarray) -> np.ndarray:
+        shape = (-1,) + (1,) * (a.ndim - 1)
+        return np.where(mask.reshape(shape), average, np.where(alone.reshape(shape), b, a)).astype(a.dtype)
+
+    mean = pick(straight.mean, mirrored.mean, 0.5 * (straight.mean + mirrored.mean), both, only_mirrored)
+    confidence = pick(straight.confidence, mirrored.confidence, 0.5 * (straight.confidence + mirrored.confidence),
+                      both, only_mirrored)
+    with np.errstate(invalid="ignore"):
+        spread = np.where(both, np.linalg.norm(straight.mean - mirrored.mean, axis=-1), np.nan).astype(np.float32)
+    scales = np.stack([straight.region_scale, mirrored.region_scale])
+    scale_seen = np.isfinite(scales)
+    region_scale = np.where(scale_seen.any(0), np.nansum(scales, 0) / np.maximum(scale_seen.sum(0), 1), np.nan)
+    worlds = np.stack([straight.world, mirrored.world])
+    world_seen = np.isfinite(worlds).all(-1, keepdims=True)
+    world = np.where(world_seen.any(0), np.nansum(np.where(world_seen, worlds, 0), 0) / np.maximum(world_seen.sum(0), 1),
+                     np.nan)
+    return FrameDetection(mean, confidence, straight.visible | mirrored.visible, region_scale.astype(np.float32),
+                          world.astype(np.float32), spread)
 
 
 def is_side_flip(previous: np.ndarray, current: np.ndarray) -> bool:
@@ -196,6 +296,35 @@ def _median_body_visibility(detection: FrameDetection) -> float:
 
 
 class _HolisticTracker(Tracker):
+    """One stream's reading of every frame, and with ``mirror_average`` a second stream's of the
+    mirrored frames, averaged (``mirror_averaged``)."""
+
+    def __init__(self, detector: MediaPipeHolistic, video: bool) -> None:
+        self.streams = [_Stream(detector, video)] + ([_Stream(detector, video)] if detector.mirror_average else [])
+
+    @property
+    def redetections(self) -> int:
+        return sum(stream.redetections for stream in self.streams)
+
+    @property
+    def side_flips(self) -> int:
+        return sum(stream.side_flips for stream in self.streams)
+
+    def __call__(self, image: np.ndarray) -> FrameDetection:
+        detection = self.streams[0](image)
+        if len(self.streams) == 2:
+            mirrored = self.streams[1](np.ascontiguousarray(image[:, ::-1]))
+            detection = mirror_averaged(detection, read_back_mirrored(mirrored, image.shape[1]))
+        return detection
+
+    def close(self) -> None:
+        for stream in self.streams:
+            stream.close()
+
+
+class _Stream:
+    """MediaPipe's graph over one stream of frames, with re-detection and side-flip tracking."""
+
     def __init__(self, detector: MediaPipeHolistic, video: bool) -> None:
         self.detector = detector
         self.video = video

@@ -36,8 +36,8 @@ from holocap.paths import cache_root
 
 CHUNK_FRAMES = 20
 CHUNK_FORMAT = "holocap.observe_chunk"
-CHUNK_VERSION = 1
-FIELDS = ("mean", "confidence", "visible", "region_scale", "world")
+CHUNK_VERSION = 2  # 2: with "spread"
+FIELDS = ("mean", "confidence", "visible", "region_scale", "world", "spread")
 
 
 @dataclass
@@ -66,8 +66,8 @@ class ObserveReport:
     cameras: list[CameraReport]
     detection_seconds: float = 0.0
     frames_detected: int = 0
-    # The raw detector outputs behind the observations, for σ calibration: "confidence" (F, C, L)
-    # and "region_scale" (F, C, S).
+    # The raw detector outputs behind the observations, for σ calibration: "confidence" (F, C, L),
+    # "region_scale" (F, C, S) and "spread" (F, C, L).
     raw: dict[str, np.ndarray] = field(default_factory=dict)
 
     def lines(self) -> list[str]:
@@ -106,7 +106,10 @@ class _CameraCache:
             try:
                 arrays = read_npz(path, CHUNK_FORMAT, CHUNK_VERSION, ValueError)
             except ValueError:
-                path.unlink(missing_ok=True)  # a damaged chunk is recomputed
+                # A damaged chunk, or one of an older layout, is recomputed: the camera is no longer
+                # complete, whatever done.json said.
+                path.unlink(missing_ok=True)
+                (self.folder / "done.json").unlink(missing_ok=True)
                 continue
             for row, position in enumerate(arrays["position"]):
                 detection = FrameDetection(*(arrays[name][row] for name in FIELDS))
@@ -215,7 +218,7 @@ def observe(inputs, detector: LandmarkDetector | None = None, sigma_model: Sigma
 
         detector = MediaPipeHolistic()
     if sigma_model is None:
-        sigma_model = packaged_sigma_model(detector.name, detector.landmark_sets)
+        sigma_model = packaged_sigma_model(detector.sigma_name, detector.landmark_sets)
     if stride < 1 or start < 0 or (stop is not None and stop < 0):
         raise ValueError(f"invalid frame range start={start}, stop={stop}, stride={stride}")
     inputs = [Path(p) for p in inputs]
@@ -341,6 +344,7 @@ def _assemble(sources, names, cached, expected, start, stride, detector, sigma_m
     visible = np.zeros((frames, cameras, landmarks), bool)
     scale = np.full((frames, cameras, regions), np.nan, np.float32)
     world = np.full((frames, cameras, world_points, 3), np.nan, np.float32)
+    spread = np.full((frames, cameras, landmarks), np.nan, np.float32)
     # Frames never decoded get the time they would have had.
     timestamps = np.array([[(start + f * stride) / (source.fps or 30.0) for source in sources]
                            for f in range(frames)], np.float64).reshape(frames, cameras)
@@ -349,7 +353,7 @@ def _assemble(sources, names, cached, expected, start, stride, detector, sigma_m
             if position >= frames:
                 continue
             mean[position, c], confidence[position, c], visible[position, c] = d.mean, d.confidence, d.visible
-            scale[position, c], world[position, c] = d.region_scale, d.world
+            scale[position, c], world[position, c], spread[position, c] = d.region_scale, d.world, d.spread
             timestamps[position, c] = timestamp
         decoded = [p for p in found if p < frames]
         camera.frames_decoded = len(decoded)
@@ -357,8 +361,8 @@ def _assemble(sources, names, cached, expected, start, stride, detector, sigma_m
         camera.frames_with_body, camera.frames_with_face = int(seen[:, 0].sum()), int(seen[:, 1].sum()) if regions > 1 else 0
         if regions >= 4:
             camera.frames_with_left_hand, camera.frames_with_right_hand = int(seen[:, 2].sum()), int(seen[:, 3].sum())
-    report.raw = {"confidence": confidence, "region_scale": scale}
-    sigma = sigma_model(confidence, scale)
+    report.raw = {"confidence": confidence, "region_scale": scale, "spread": spread}
+    sigma = sigma_model(confidence, scale, spread)
     visible &= np.isfinite(sigma) & np.isfinite(mean).all(-1)
     return Observations(camera_names=names, landmark_sets=detector.landmark_sets, mean=mean, sigma=sigma,
                         visible=visible, timestamps=timestamps,
