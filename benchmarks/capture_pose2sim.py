@@ -1,7 +1,7 @@
 """Real-data benchmark: calibration-free capture of the Pose2Sim demo vs its Qualisys calibration.
 
     .venv/bin/python benchmarks/capture_pose2sim.py [--out out/pose2sim] [--reuse] [--no-time-offsets] [--temporal W]
-        [--same-lens]
+        [--same-lens] [--mirror-average]
 
 Runs ``holocap capture`` on the 4 demo videos without their calibration (``--reuse`` reads an
 existing OUT/ instead; ``--same-lens`` tells it the four cameras are one model, as they are:
@@ -36,7 +36,7 @@ from holocap.camera import load_qualisys_calibration, triangulate_tracks, umeyam
 from holocap.fit.capture import Capture, CaptureOptions, capture_inputs  # noqa: E402
 from holocap.fit.solver import FitWeights  # noqa: E402
 from holocap.model import HumanModel, packaged_landmark_set  # noqa: E402
-from holocap.observe import Observations  # noqa: E402
+from holocap.observe import MediaPipeHolistic, Observations  # noqa: E402
 
 SAMPLE = Path(str(resources.files("holocap") / "data" / "samples" / "pose2sim_demo"))
 
@@ -85,6 +85,8 @@ def main() -> None:
     parser.add_argument("--no-time-offsets", action="store_true", help="assume synchronised cameras")
     parser.add_argument("--temporal", type=float, default=None, help="FitWeights.temporal (default: the shipped one)")
     parser.add_argument("--same-lens", action="store_true", help="the four cameras are one model: one field of view")
+    parser.add_argument("--mirror-average", action="store_true",
+                        help="observe with MediaPipeHolistic(mirror_average=True): each frame read mirrored too")
     arguments = parser.parse_args()
     videos = sorted((SAMPLE / "videos").glob("*.mp4"))
     model = HumanModel()
@@ -93,7 +95,7 @@ def main() -> None:
         capture_inputs(videos, arguments.out, CaptureOptions(iterations=arguments.iterations,
                                                                  estimate_time_offsets=not arguments.no_time_offsets,
                                                                  weights=weights, same_lens=arguments.same_lens),
-                       model=model)
+                       model=model, detector=MediaPipeHolistic(mirror_average=arguments.mirror_average))
     capture = Capture.load(arguments.out)
     observations = Observations.load(arguments.out / "observations.npz")
     # The videos are named cam01..cam04; the calibration's cameras are in the same order.

@@ -3,7 +3,7 @@
     .venv/bin/holocap synth --out out/synth_capture --scenes 2 --views 4 --frames 12 --res 384 \\
         --samples 4 --seed 20260101
     .venv/bin/python benchmarks/capture_synthetic.py out/synth_capture [--iterations 30] [--ablations] [--json F]
-        [--views 4,1] [--variants NAMES]
+        [--views 4,1] [--variants NAMES] [--mirror-average]
 
 For every scene of a ``holocap synth`` dataset (the full benchmark set of
 ``benchmarks/synthetic/make_benchmark_set.py`` works too), MediaPipe Holistic observes each
@@ -48,7 +48,7 @@ from holocap.camera import load_cameras_json, umeyama  # noqa: E402
 from holocap.fit.capture import CaptureOptions, body_height, default_priors, fit_observations  # noqa: E402
 from holocap.model import HumanModel, HumanParams  # noqa: E402
 from holocap.model.body_joints import body_joint_set  # noqa: E402
-from holocap.observe import observe  # noqa: E402
+from holocap.observe import MediaPipeHolistic, observe  # noqa: E402
 
 
 def view_folders(scene: Path, cameras: list[str], scratch: Path) -> list[Path]:
@@ -163,7 +163,10 @@ def main() -> None:
     parser.add_argument("--views", type=str, default=None, help="view counts to run, e.g. 4,1 (default: all)")
     parser.add_argument("--variants", type=str, default=None,
                         help="comma-separated variant names to run (default: full, and the ablations with --ablations)")
+    parser.add_argument("--mirror-average", action="store_true",
+                        help="observe with MediaPipeHolistic(mirror_average=True): each frame read mirrored too")
     arguments = parser.parse_args()
+    detector = MediaPipeHolistic(mirror_average=arguments.mirror_average)
     model = HumanModel()
     joints = body_joint_set()
     parts = region_vertices(model)
@@ -181,7 +184,7 @@ def main() -> None:
             truth = np.stack([np.load(frame)["body_joints"] for frame in frames]).astype(np.float64)
             true_vertices = np.stack([np.load(frame)["vertices"] for frame in frames]).astype(np.float64)
             true_height = body_height(model, HumanParams.load(scene / "params.npz").body_shape)
-            observations, _ = observe(view_folders(scene, names, Path(scratch)), progress=False)
+            observations, _ = observe(view_folders(scene, names, Path(scratch)), detector, progress=False)
             counts = range(len(names), 0, -1) if arguments.views is None else map(int, arguments.views.split(","))
             for count in counts:
                 chosen = list(range(count))

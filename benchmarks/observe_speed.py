@@ -3,12 +3,14 @@ whether feeding full-resolution frames (face and hand crops cut at full resoluti
 downscaled frames, judged by cross-view consistency with the Qualisys calibration.
 
     .venv/bin/python benchmarks/observe_speed.py [--frames 100] [--max-sides none,960] [--workers 1,2] [--save DIR]
+        [--mirror off,on]
     .venv/bin/python benchmarks/observe_speed.py --detector-only [--frames 100]
 
 For each path: frames per second per view, end to end (decode + detect, no cache), and the
 decode-only rate; then, per landmark group, the leave-one-view-out reprojection error: each
 detection is compared with the projection of the point triangulated from the *other* views
-(median pixels, and as a fraction of the region's size).
+(median pixels, and as a fraction of the region's size). ``--mirror off,on`` also runs each path with
+``MediaPipeHolistic(mirror_average=True)`` (every frame read mirrored too, the two readings averaged).
 """
 
 from __future__ import annotations
@@ -82,6 +84,7 @@ def main() -> None:
     parser.add_argument("--detector-only", action="store_true",
                         help="only time detection on pre-decoded frames (best and median of 20-frame chunks)")
     parser.add_argument("--save", type=Path, default=None, help="write each path's Observations here")
+    parser.add_argument("--mirror", default="off", help="mirror averaging: off, on, or off,on to compare")
     args = parser.parse_args()
     videos = [DEMO / "videos" / f"{n}.mp4" for n in NAMES]
     if args.detector_only:
@@ -94,10 +97,11 @@ def main() -> None:
     decode_rate = decoded / (time.perf_counter() - began)
     print(f"decode only: {decode_rate:.1f} frames/s ({decoded} frames)")
     results = {"decode_fps": decode_rate}
-    runs = [(side, int(workers)) for side in args.max_sides.split(",") for workers in args.workers.split(",")]
-    for text, workers in runs:
+    runs = [(side, int(workers), mirror == "on") for side in args.max_sides.split(",")
+            for workers in args.workers.split(",") for mirror in args.mirror.split(",")]
+    for text, workers, mirror in runs:
         max_side = None if text == "none" else int(text)
-        detector = MediaPipeHolistic(max_side=max_side)
+        detector = MediaPipeHolistic(max_side=max_side, mirror_average=mirror)
         observations, report = observe(videos, detector, stop=args.frames, cache=False, workers=workers)
         rates = {c.name: c.frames_detected / c.detection_seconds for c in report.cameras}
         total = report.frames_detected / report.detection_seconds
@@ -113,14 +117,16 @@ def main() -> None:
                           "median_px": float(np.nanmedian(e)) if np.isfinite(e).any() else None}
         line["seen"] = [(c.name, c.frames_with_body, c.frames_with_face, c.frames_with_left_hand,
                          c.frames_with_right_hand) for c in report.cameras]
-        results[f"{max_side}/workers={workers}"] = line
-        print(f"max_side={max_side}, workers={workers}: {report.detection_seconds:.1f} s, {total:.1f} frames/s overall;",
+        run = f"max_side={max_side}, workers={workers}" + (", mirror average" if mirror else "")
+        results[run] = line
+        print(f"{run}: {report.detection_seconds:.1f} s, {total:.1f} frames/s overall;",
               ", ".join(f"{k} {v:.1f}" for k, v in rates.items()))
         print("  " + json.dumps({k: v for k, v in line.items() if k.startswith("mediapipe") or k == "seen"}))
         if args.save is not None:
             args.save.mkdir(parents=True, exist_ok=True)
-            observations.save(args.save / f"demo_max_side_{max_side}_workers_{workers}.npz")
-            np.save(args.save / f"demo_max_side_{max_side}_workers_{workers}_loo_error.npy", error)
+            stem = f"demo_max_side_{max_side}_workers_{workers}" + ("_mirror_average" if mirror else "")
+            observations.save(args.save / f"{stem}.npz")
+            np.save(args.save / f"{stem}_loo_error.npy", error)
     print(json.dumps(results, indent=1))
 
 

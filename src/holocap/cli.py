@@ -85,6 +85,9 @@ def observe(
     images: bool = typer.Option(False, "--images", help="Detect every frame independently (no tracking)."),
     no_cache: bool = typer.Option(False, "--no-cache", help="Neither read nor write the detection cache."),
     cache_dir: Path = typer.Option(None, help="Detection cache folder (default: <cache root>/observe)."),
+    mirror_average: bool = typer.Option(False, "--mirror-average",
+                                        help="Also read every frame mirrored and average the two readings; σ grows "
+                                             "where they disagree (twice the detection time, docs/OBSERVE.md)."),
 ) -> None:
     """Detect body, face and hand landmarks with σ in every frame of every camera (docs/OBSERVE.md).
 
@@ -95,9 +98,9 @@ def observe(
     from holocap.observe import observe as run_observe
 
     try:
-        observations, report = run_observe(inputs, MediaPipeHolistic(max_side=max_side), start=start, stop=stop,
-                                           stride=stride, video=not images, cache=not no_cache,
-                                           cache_dir=cache_dir, progress=True)
+        detector = MediaPipeHolistic(max_side=max_side, mirror_average=mirror_average)
+        observations, report = run_observe(inputs, detector, start=start, stop=stop, stride=stride, video=not images,
+                                           cache=not no_cache, cache_dir=cache_dir, progress=True)
     except InputError as error:
         typer.echo(f"error: {error}", err=True)
         raise typer.Exit(1)
@@ -230,6 +233,9 @@ def capture(
                                                 "kept as it is; cameras matched to inputs by name, else in order."),
     same_lens: bool = typer.Option(False, "--same-lens", help="All cameras are one make and model at one zoom: "
                                                               "their common field of view is estimated too."),
+    mirror_average: bool = typer.Option(False, "--mirror-average",
+                                        help="Also read every frame mirrored and average the two readings; σ grows "
+                                             "where they disagree (twice the detection time, docs/OBSERVE.md)."),
 ) -> None:
     """Capture the person: observe, initialise, calibrate, fit, and write OUT/ (docs/FORMAT.md).
 
@@ -241,6 +247,7 @@ def capture(
     from holocap.fit.capture import CaptureError, CaptureOptions, capture_inputs
     from holocap.io import InputError
     from holocap.model import HumanModel, LandmarkSetError
+    from holocap.observe import MediaPipeHolistic
 
     inputs = inputs or embedded_sample_videos()
     try:
@@ -248,7 +255,8 @@ def capture(
         model = HumanModel()
         options = CaptureOptions(iterations=iterations, height=height, window=window, overlap=overlap,
                                  cameras=cameras, same_lens=same_lens)
-        result = capture_inputs(inputs, out, options, model=model, stop=stop)
+        result = capture_inputs(inputs, out, options, model=model, stop=stop,
+                                detector=MediaPipeHolistic(mirror_average=mirror_average))
         animation = export_capture(out, "glb", model=model)  # what animators open first
     except (InputError, CaptureError, CameraFileError, LandmarkSetError, ExportError) as error:
         typer.echo(f"error: {error}", err=True)

@@ -890,12 +890,14 @@ def default_priors() -> dict[str, Prior]:
 
 
 def capture_inputs(inputs: list[Path], out: Path, options: CaptureOptions | None = None,
-                   model: HumanModel | None = None, progress: bool = True, stop: int | None = None) -> Capture:
+                   model: HumanModel | None = None, progress: bool = True, stop: int | None = None,
+                   detector=None) -> Capture:
     """The main job: observe every input (one camera each), fit, and write ``out/``.
 
     Writes ``observations.npz`` as soon as detection is done (detections are also cached per
     input, so an interrupted run resumes), then ``capture.npz``, ``cameras.json`` and
-    ``summary.json``. ``stop`` limits every input to its first frames.
+    ``summary.json``. ``stop`` limits every input to its first frames; ``detector`` (a
+    ``LandmarkDetector``) defaults to ``MediaPipeHolistic()``.
     """
     from holocap.io import open_source
     from holocap.observe import observe
@@ -903,7 +905,7 @@ def capture_inputs(inputs: list[Path], out: Path, options: CaptureOptions | None
     out = Path(out)
     sources = [open_source(path) for path in inputs]  # bad paths fail before any work
     observe_start = time.perf_counter()
-    observations, report = observe(inputs, stop=stop, progress=progress)
+    observations, report = observe(inputs, detector, stop=stop, progress=progress)
     observe_seconds = time.perf_counter() - observe_start
     out.mkdir(parents=True, exist_ok=True)
     observations.save(out / "observations.npz")
