@@ -250,11 +250,10 @@ def mirror_averaged(straight: FrameDetection, mirrored: FrameDetection) -> Frame
     (spread NaN). The mirrored reading takes the straight one's left/right labelling first: the
     two may disagree on sides as a track does between frames.
 
-    Why the landmarks only one reading found are kept: on the demo, the hands the mirrored reading
-    alone found (5-14 more frames per camera and hand) took the rig's focal error from -5% to -2%;
-    on the renders they raised the hands' gross failures from 9-10% to 12-15% and still improved
-    the capture. Keeping the straight reading's landmarks only left the focal error at -5.6%
-    (docs/OBSERVE.md, "Mirror averaging")."""
+    Why the landmarks only one reading found are kept: with them the demo's rig reaches a focal
+    error of -2% (one reading: -5.5%); keeping the straight reading's landmarks only left it at
+    -5.6%. On the renders they raise the hands' gross failures from 9-10% to 12-15%, and the
+    capture still improves (docs/BENCHMARKS.md, "Mirror averaging in capture")."""
     if np.isfinite(straight.region_scale[0]) and np.isfinite(mirrored.region_scale[0]) \
             and is_side_flip(straight.mean[BODY], mirrored.mean[BODY]):
         mirrored = swap_sides(mirrored)
