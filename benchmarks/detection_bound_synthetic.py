@@ -1,6 +1,6 @@
 """What MediaPipe's detections on the synthetic renders allow at best, with the true cameras.
 
-    .venv/bin/python benchmarks/detection_bound_synthetic.py out/synth_small_v2 [--json F]
+    .venv/bin/python benchmarks/detection_bound_synthetic.py out/synth_small_v2 [--json F] [--mirror-average]
 
 For every scene of a ``holocap.synth`` dataset, the detections that ``capture_synthetic.py``
 fits (MediaPipe Holistic) are compared with the renders' exact ground truth, using the true
@@ -45,7 +45,7 @@ from holocap.fit.capture import _as_tracks, _rig_visible  # noqa: E402
 from holocap.fit.mirror import mirror_permutation, relabel_swapped_readings, with_sides_exchanged  # noqa: E402
 from holocap.model import HumanModel, HumanParams  # noqa: E402
 from holocap.model.landmarks import packaged_landmark_set  # noqa: E402
-from holocap.observe import observe  # noqa: E402
+from holocap.observe import MediaPipeHolistic, observe  # noqa: E402
 
 BODY = "mediapipe_body"
 # MediaPipe's shoulders, elbows, wrists, hips, knees and ankles.
@@ -105,7 +105,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("dataset", type=Path)
     parser.add_argument("--json", type=Path, default=None, help="write every scene's figures here")
+    parser.add_argument("--mirror-average", action="store_true",
+                        help="detections of MediaPipeHolistic(mirror_average=True), as capture_synthetic.py --mirror-average")
     arguments = parser.parse_args()
+    detector = MediaPipeHolistic(mirror_average=arguments.mirror_average)
     model = HumanModel()
     rows = []
     with tempfile.TemporaryDirectory() as scratch:
@@ -113,7 +116,7 @@ def main() -> None:
             info = json.loads((scene / "scene.json").read_text())
             names = list(info["camera_names"])
             cameras = load_cameras_json(scene / "cameras.json")
-            observations, _ = observe(view_folders(scene, names, Path(scratch)), progress=False)
+            observations, _ = observe(view_folders(scene, names, Path(scratch)), detector, progress=False)
             if len(observations.timestamps) < info["num_frames"]:
                 print(f"{scene.name}: not every frame rendered, skipped")
                 continue
