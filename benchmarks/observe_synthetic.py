@@ -157,7 +157,7 @@ def fitted_sigma(detector, confidence: np.ndarray, region_scale: np.ndarray, spr
 
     Why on the found landmarks, not on every detection: fitted on every detection, the Gaussian
     likelihood covers the gross failures (hundreds of σ off, even where the two readings agree) by
-    inflating σ of every found landmark 2-4x (held-out RMS e/σ 0.2-0.6 on them; docs/OBSERVE.md),
+    inflating σ of every found landmark 2-4x (cross-validated RMS e/σ 0.2-0.6 on them; docs/BENCHMARKS.md),
     which weakens the detections against the priors; the capture's robust loss takes the gross
     failures instead.
 

@@ -137,7 +137,7 @@ class MediaPipeHolistic(LandmarkDetector):
 
     @property
     def sigma_name(self) -> str:
-        # Averaged readings err less, and their spread enters σ: they have a σ model of their own.
+        # Averaged readings err otherwise than single ones, and their spread enters σ: a σ model of their own.
         return f"{self.name}_mirror_average" if self.mirror_average else self.name
 
     @staticmethod
