@@ -248,9 +248,14 @@ def test_cli_observe_writes_observations_and_reports_bad_input(tmp_path, monkeyp
     assert "no person was seen" in result.output
     observations = Observations.load(tmp_path / "o.npz")
     assert observations.shape == (3, 1, 553) and not observations.visible.any()
-    mirrored = runner.invoke(app, ["observe", str(video), "-o", str(tmp_path / "m.npz"), "--mirror-average"])
-    assert mirrored.exit_code == 0, mirrored.output
-    assert "mirror_average" in Observations.load(tmp_path / "m.npz").detector
+    # One camera is read mirrored too unless told otherwise; several are not.
+    assert "mirror_average" in observations.detector
+    single = runner.invoke(app, ["observe", str(video), "-o", str(tmp_path / "s.npz"), "--single-reading"])
+    assert single.exit_code == 0, single.output
+    assert "mirror_average" not in Observations.load(tmp_path / "s.npz").detector
+    two = runner.invoke(app, ["observe", str(video), str(video), "-o", str(tmp_path / "t.npz")])
+    assert two.exit_code == 0, two.output
+    assert "mirror_average" not in Observations.load(tmp_path / "t.npz").detector
 
 
 def test_packaged_sigma_model_matches_the_mediapipe_backend():

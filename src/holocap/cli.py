@@ -85,20 +85,21 @@ def observe(
     images: bool = typer.Option(False, "--images", help="Detect every frame independently (no tracking)."),
     no_cache: bool = typer.Option(False, "--no-cache", help="Neither read nor write the detection cache."),
     cache_dir: Path = typer.Option(None, help="Detection cache folder (default: <cache root>/observe)."),
-    mirror_average: bool = typer.Option(False, "--mirror-average",
-                                        help="Also read every frame mirrored and average the two readings; σ grows "
-                                             "where they disagree (twice the detection time, docs/OBSERVE.md)."),
+    mirror_average: bool | None = typer.Option(
+        None, "--mirror-average/--single-reading",
+        help="Also read every frame mirrored and average the two readings; σ grows where they disagree (twice "
+             "the detection time, docs/OBSERVE.md). Default: mirror-averaged for one camera, one reading for several."),
 ) -> None:
     """Detect body, face and hand landmarks with σ in every frame of every camera (docs/OBSERVE.md).
 
     Re-runs reuse the cache; an interrupted run resumes where it stopped.
     """
     from holocap.io import InputError
-    from holocap.observe import MediaPipeHolistic
     from holocap.observe import observe as run_observe
+    from holocap.observe.mediapipe_holistic import holistic_for
 
     try:
-        detector = MediaPipeHolistic(max_side=max_side, mirror_average=mirror_average)
+        detector = holistic_for(len(inputs), mirror_average, max_side=max_side)
         observations, report = run_observe(inputs, detector, start=start, stop=stop, stride=stride, video=not images,
                                            cache=not no_cache, cache_dir=cache_dir, progress=True)
     except InputError as error:
@@ -233,9 +234,10 @@ def capture(
                                                 "kept as it is; cameras matched to inputs by name, else in order."),
     same_lens: bool = typer.Option(False, "--same-lens", help="All cameras are one make and model at one zoom: "
                                                               "their common field of view is estimated too."),
-    mirror_average: bool = typer.Option(False, "--mirror-average",
-                                        help="Also read every frame mirrored and average the two readings; σ grows "
-                                             "where they disagree (twice the detection time, docs/OBSERVE.md)."),
+    mirror_average: bool | None = typer.Option(
+        None, "--mirror-average/--single-reading",
+        help="Also read every frame mirrored and average the two readings; σ grows where they disagree (twice "
+             "the detection time, docs/OBSERVE.md). Default: mirror-averaged for one camera, one reading for several."),
 ) -> None:
     """Capture the person: observe, initialise, calibrate, fit, and write OUT/ (docs/FORMAT.md).
 
@@ -247,7 +249,7 @@ def capture(
     from holocap.fit.capture import CaptureError, CaptureOptions, capture_inputs
     from holocap.io import InputError
     from holocap.model import HumanModel, LandmarkSetError
-    from holocap.observe import MediaPipeHolistic
+    from holocap.observe.mediapipe_holistic import holistic_for
 
     inputs = inputs or embedded_sample_videos()
     try:
@@ -256,7 +258,7 @@ def capture(
         options = CaptureOptions(iterations=iterations, height=height, window=window, overlap=overlap,
                                  cameras=cameras, same_lens=same_lens)
         result = capture_inputs(inputs, out, options, model=model, stop=stop,
-                                detector=MediaPipeHolistic(mirror_average=mirror_average))
+                                detector=holistic_for(len(inputs), mirror_average))
         animation = export_capture(out, "glb", model=model)  # what animators open first
     except (InputError, CaptureError, CameraFileError, LandmarkSetError, ExportError) as error:
         typer.echo(f"error: {error}", err=True)

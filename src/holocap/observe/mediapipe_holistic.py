@@ -198,6 +198,16 @@ class MediaPipeHolistic(LandmarkDetector):
         return []
 
 
+def holistic_for(camera_count: int, mirror_average: bool | None = None, **options) -> MediaPipeHolistic:
+    """MediaPipe Holistic for a recording of ``camera_count`` cameras (``options``: the other
+    arguments of ``MediaPipeHolistic``). ``mirror_average`` None: mirror-averaged for one camera,
+    where it costs seconds and gains most (synthetic single-view PA-MPJPE 85.2 -> 78.6 mm), one
+    reading for several, where the demo's cameras improve too (focal error -5.5% -> -2%) but
+    detection takes twice as long (14.6 -> 28.9 s for 4 x 100 frames; docs/BENCHMARKS.md, "Mirror
+    averaging in capture")."""
+    return MediaPipeHolistic(mirror_average=camera_count == 1 if mirror_average is None else mirror_average, **options)
+
+
 def _side_order(face: np.ndarray) -> np.ndarray:
     """(553,) the landmark order that exchanges the subject's sides: body pairs and hands swapped,
     the face's (478,) landmarks taken in the order ``face``."""
