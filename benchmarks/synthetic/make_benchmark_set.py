@@ -1,6 +1,6 @@
 """The fixed-seed synthetic benchmark set used by the capture benchmarks (generated, not committed).
 
-    .venv/bin/python benchmarks/synthetic/make_benchmark_set.py --out data/synth_benchmark
+    .venv/bin/python benchmarks/synthetic/make_benchmark_set.py --out out/synth_benchmark
 
 Default: 8 sequences x 4 views x 60 frames at 540p (short side 540: 960x540 landscape or 540x960
 portrait views), 16 samples with denoising, seed 20260101 — varied people (Anny's population
@@ -24,7 +24,7 @@ SMALL = {"scenes": 4, "frames": 20, "samples": 8}
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--out", type=Path, default=Path("data/synth_benchmark"))
+    parser.add_argument("--out", type=Path, default=Path("out/synth_benchmark"))  # out/ is git-ignored
     parser.add_argument("--ray", default=None, help="Ray address ('local' starts one)")
     parser.add_argument("--quick", action="store_true", help="a 2 x 2 x 4 frames, 128 px preview with the same seed")
     parser.add_argument("--small", action="store_true", help="4 x 4 views x 20 frames at 540p, 8 samples")
