@@ -26,6 +26,10 @@ optimisation, uniform σ, no pose prior, no temporal term), holocap's own (no le
 relabelling, no self-calibration of the rig, no detector 3D term) and two diagnostics: the true
 intrinsics (how much the field-of-view prior costs) and, with several views, the true cameras
 (the body's own error).
+
+Every view count is fitted on the same detections, one reading per frame unless ``--mirror-average``
+(each frame read mirrored too). ``holocap capture`` mirror-averages a single camera by default, so
+its one-view figures are those of ``--mirror-average``.
 """
 
 from __future__ import annotations
