@@ -927,6 +927,7 @@ def capture_inputs(inputs: list[Path], out: Path, options: CaptureOptions | None
     capture.summary["timings_s"] = {"observe": observe_seconds, **capture.summary["timings_s"]}
     capture.summary["timings_s"]["total"] += observe_seconds
     capture.summary["observe"] = report.lines()
+    capture.summary["detector"] = observations.detector  # with its options (mirror averaging) and σ model
     capture.summary["inputs"] = [str(path) for path in inputs]
     capture.save(out, labels=model.param_labels)
     return capture
