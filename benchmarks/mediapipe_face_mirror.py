@@ -13,7 +13,7 @@ symmetric, so the answer must be an involution whose fixed points lie on the mid
 refuses to write anything else. Why learnt, not looked up: the wheel ships no canonical mesh, and
 mirroring holocap's own embedding of the landmarks on the (symmetric) Anny template is not an
 involution — the embedding is fitted to noisy detections, 3 mm apart from its mirror image in the
-median. ``--write`` ships the result as src/holocap/data/observe/mediapipe_face_mirror.npz.
+median (a scratch check, not a repository command). ``--write`` ships the result as src/holocap/data/observe/mediapipe_face_mirror.npz.
 """
 
 from __future__ import annotations

@@ -268,26 +268,23 @@ def mirror_averaged(straight: FrameDetection, mirrored: FrameDetection) -> Frame
             and is_side_flip(straight.mean[BODY], mirrored.mean[BODY]):
         mirrored = swap_sides(mirrored)
     both = straight.visible & mirrored.visible
-    only_mirrored = mirrored.visible & ~straight.visible
-
-    def pick(a: np.ndarray, b: np.ndarray, average: np.ndarray, mask: np.ndarray, alone: np.ndarray) -> np.ndarray:
-        shape = (-1,) + (1,) * (a.ndim - 1)
-        return np.where(mask.reshape(shape), average, np.where(alone.reshape(shape), b, a)).astype(a.dtype)
-
-    mean = pick(straight.mean, mirrored.mean, 0.5 * (straight.mean + mirrored.mean), both, only_mirrored)
-    confidence = pick(straight.confidence, mirrored.confidence, 0.5 * (straight.confidence + mirrored.confidence),
-                      both, only_mirrored)
+    mean = _mean_where_known(straight.mean, straight.visible, mirrored.mean, mirrored.visible)
+    confidence = _mean_where_known(straight.confidence, straight.visible, mirrored.confidence, mirrored.visible)
     with np.errstate(invalid="ignore"):
         spread = np.where(both, np.linalg.norm(straight.mean - mirrored.mean, axis=-1), np.nan).astype(np.float32)
-    scales = np.stack([straight.region_scale, mirrored.region_scale])
-    scale_seen = np.isfinite(scales)
-    region_scale = np.where(scale_seen.any(0), np.nansum(scales, 0) / np.maximum(scale_seen.sum(0), 1), np.nan)
-    worlds = np.stack([straight.world, mirrored.world])
-    world_seen = np.isfinite(worlds).all(-1, keepdims=True)
-    world = np.where(world_seen.any(0), np.nansum(np.where(world_seen, worlds, 0), 0) / np.maximum(world_seen.sum(0), 1),
-                     np.nan)
-    return FrameDetection(mean, confidence, straight.visible | mirrored.visible, region_scale.astype(np.float32),
-                          world.astype(np.float32), spread)
+    region_scale = _mean_where_known(straight.region_scale, np.isfinite(straight.region_scale),
+                                     mirrored.region_scale, np.isfinite(mirrored.region_scale))
+    world = _mean_where_known(straight.world, np.isfinite(straight.world).all(-1),
+                              mirrored.world, np.isfinite(mirrored.world).all(-1))
+    return FrameDetection(mean, confidence, straight.visible | mirrored.visible, region_scale, world, spread)
+
+
+def _mean_where_known(a: np.ndarray, a_known: np.ndarray, b: np.ndarray, b_known: np.ndarray) -> np.ndarray:
+    """(N, ...) the mean of ``a`` and ``b`` where both are known ((N,) masks), the known one where
+    one is, ``a`` where neither is."""
+    shape = (-1,) + (1,) * (a.ndim - 1)
+    both, only_b = (a_known & b_known).reshape(shape), (b_known & ~a_known).reshape(shape)
+    return np.where(both, 0.5 * (a + b), np.where(only_b, b, a)).astype(a.dtype)
 
 
 def is_side_flip(previous: np.ndarray, current: np.ndarray) -> bool:
