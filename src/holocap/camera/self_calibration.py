@@ -23,12 +23,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import roma
 import torch
 from scipy.optimize import least_squares
-from scipy.spatial.transform import Rotation
 
 from holocap.camera.cameras import Cameras
-from holocap.camera.triangulation import MIN_DEPTH_M, ideal_pixels, triangulate
+from holocap.camera.triangulation import MIN_DEPTH_M, ideal_pixels, triangulate_tensors
 
 
 @dataclass
@@ -87,58 +87,65 @@ def refine_rig(cameras: Cameras, pixels: np.ndarray, visible: np.ndarray, sigma:
     visible = visible[tracks]
     weights = np.where(visible, 1.0 / np.where(visible, sigma[tracks], 1.0), 0.0)  # (N, C)
 
-    K0 = cameras.K.detach().cpu().double().numpy()
-    R0 = cameras.R.detach().cpu().double().numpy()
-    t0 = cameras.t.detach().cpu().double().numpy()
-    dist = cameras.dist.detach().cpu().double().numpy()
-    ideal = ideal_pixels(np.nan_to_num(pixels[tracks]), K0, dist)  # (N, C, 2)
-    centres0 = -np.einsum("cji,cj->ci", R0, t0)
-    baseline0 = _mean_baseline(centres0, reference)
-    moving = np.ones(count, bool)
-    moving[reference] = False
+    K0 = cameras.K.detach().cpu().double()
+    R0 = cameras.R.detach().cpu().double()
+    t0 = cameras.t.detach().cpu().double()
+    ideal = torch.from_numpy(ideal_pixels(np.nan_to_num(pixels[tracks]), K0.numpy(),
+                                          cameras.dist.detach().cpu().double().numpy()))  # (N, C, 2)
+    weights = torch.from_numpy(weights)
+    centres0 = -(R0.transpose(1, 2) @ t0[..., None])[..., 0]
+    baseline0 = float(_mean_baseline(centres0, reference))
+    moving = torch.ones(count, 1, dtype=torch.float64)
+    moving[reference] = 0.0
 
     focal_unknowns = 0 if not refine_focal else 1 if shared_focal else count
 
-    def unpack(x: np.ndarray):
+    def unpack(x: torch.Tensor):
         extrinsics = x[:6 * count].reshape(count, 6)
-        rotvec = np.where(moving[:, None], extrinsics[:, :3], 0.0)
-        R = Rotation.from_rotvec(rotvec).as_matrix() @ R0
-        centres = centres0 + np.where(moving[:, None], extrinsics[:, 3:6], 0.0)
-        relative = centres - centres[reference]
-        centres = centres[reference] + relative * (baseline0 / _mean_baseline(centres, reference))
-        t = -np.einsum("cij,cj->ci", R, centres)
-        log_focal = np.broadcast_to(x[6 * count:], (count,)) if refine_focal else np.zeros(count)
-        K = K0.copy()
-        K[:, :2, :2] *= np.exp(log_focal)[:, None, None]
-        return K, R, t, log_focal
+        R = roma.rotvec_to_rotmat(extrinsics[:, :3] * moving) @ R0
+        centres = centres0 + extrinsics[:, 3:6] * moving
+        centres = centres[reference] + (centres - centres[reference]) * (baseline0 / _mean_baseline(centres, reference))
+        t = -(R @ centres[..., None])[..., 0]
+        log_focal = x[6 * count:].expand(count) if refine_focal else x.new_zeros(count)
+        K = torch.cat([torch.cat([K0[:, :2, :2] * torch.exp(log_focal)[:, None, None], K0[:, :2, 2:]], dim=2),
+                       K0[:, 2:]], dim=1)
+        return K, R, t
 
-    def residuals(x: np.ndarray) -> np.ndarray:
-        K, R, t, _ = unpack(x)
-        P = K @ np.concatenate([R, t[:, :, None]], axis=2)  # (C, 3, 4)
-        points = triangulate(P, ideal, weights)
-        projected = np.einsum("cij,ncj->nci", P[:, :, :3], points[:, None, :].repeat(count, 1)) + P[None, :, :, 3]
+    def residuals(x: torch.Tensor) -> torch.Tensor:
+        K, R, t = unpack(x)
+        P = K @ torch.cat([R, t[:, :, None]], dim=2)  # (C, 3, 4)
+        points = triangulate_tensors(P, ideal, weights)
+        projected = torch.einsum("cij,nj->nci", P[:, :, :3], points) + P[None, :, :, 3]
         # A point behind a camera is clamped to MIN_DEPTH_M there: its residual is large but finite.
-        depth = np.maximum(projected[..., 2:], MIN_DEPTH_M)
-        error = ((projected[..., :2] / depth - ideal) * weights[..., None]).ravel()
+        depth = projected[..., 2:].clamp_min(MIN_DEPTH_M)
+        error = ((projected[..., :2] / depth - ideal) * weights[..., None]).reshape(-1)
         # The Cauchy loss is applied here, not by the solver, so that it spares the focal prior
         # (a robust prior would let a poorly constrained focal length run away): each residual r
         # becomes sign(r)·√(s² log(1 + r²/s²)), whose square is the Cauchy cost.
-        robust = np.sign(error) * robust_scale * np.sqrt(np.log1p((error / robust_scale) ** 2))
+        robust = torch.sign(error) * robust_scale * torch.sqrt(torch.log1p((error / robust_scale) ** 2))
         prior = x[6 * count:] / focal_prior_sigma
-        return np.concatenate([robust, prior])
+        return torch.cat([robust, prior])
+
+    def as_tensor(x: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(np.asarray(x, dtype=np.float64))
 
     x0 = np.zeros(6 * count + focal_unknowns)
     scale = np.r_[np.tile(np.r_[[1e-2] * 3, [1e-2 * baseline0] * 3], count), [1e-2] * focal_unknowns]
-    solution = least_squares(residuals, x0, method="trf", x_scale=scale, max_nfev=max_evaluations)
-    K, R, t, _ = unpack(solution.x)
+    # Finite differences: forward-mode differentiation (torch.func.jacfwd) through the batched
+    # triangulation took 40 evaluations' time for a Jacobian of 25 unknowns, finite differences 26.
+    solution = least_squares(lambda x: residuals(as_tensor(x)).numpy(), x0, method="trf", x_scale=scale,
+                             max_nfev=max_evaluations)
+    with torch.no_grad():
+        K, R, t = unpack(as_tensor(solution.x))
+        cost_before = float(0.5 * (residuals(as_tensor(x0)) ** 2).sum())
     dtype = cameras.dtype
-    refined = Cameras(names=list(cameras.names), K=torch.as_tensor(K, dtype=dtype), dist=cameras.dist,
-                      R=torch.as_tensor(R, dtype=dtype), t=torch.as_tensor(t, dtype=dtype),
+    refined = Cameras(names=list(cameras.names), K=K.to(dtype), dist=cameras.dist, R=R.to(dtype), t=t.to(dtype),
                       image_size=cameras.image_size, time_offset=cameras.time_offset)
-    return RigRefinement(refined, float(0.5 * (residuals(x0) ** 2).sum()), float(solution.cost), len(tracks),
-                         int(visible.sum()), int(solution.nfev))
+    return RigRefinement(refined, cost_before, float(solution.cost), len(tracks), int(visible.sum()),
+                         int(solution.nfev))
 
 
-def _mean_baseline(centres: np.ndarray, reference: int) -> float:
-    others = np.delete(centres, reference, axis=0)
-    return float(np.linalg.norm(others - centres[reference], axis=1).mean())
+def _mean_baseline(centres: torch.Tensor, reference: int) -> torch.Tensor:
+    """() mean distance of the other camera centres (C, 3) to the reference one."""
+    others = torch.cat([centres[:reference], centres[reference + 1:]])
+    return torch.linalg.norm(others - centres[reference], dim=1).mean()

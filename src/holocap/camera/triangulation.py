@@ -8,6 +8,7 @@ locked onto another person in one camera), so this module solves the DLT itself,
 from __future__ import annotations
 
 import numpy as np
+import torch
 
 from .cameras import Cameras
 from .projection import undistort_pixels
@@ -19,17 +20,26 @@ MIN_DEPTH_M = 1e-3
 def triangulate(P: np.ndarray, pixels: np.ndarray, weights: np.ndarray) -> np.ndarray:
     """(N, 3) points from (C, 3, 4) projections, (N, C, 2) ideal (undistorted) pixels and (N, C) weights.
 
+    NumPy arrays in and out of ``triangulate_tensors``.
+    """
+    return triangulate_tensors(*(torch.from_numpy(np.asarray(a, dtype=np.float64)) for a in (P, pixels, weights))).numpy()
+
+
+def triangulate_tensors(P: torch.Tensor, pixels: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """(N, 3) points from (C, 3, 4) projections, (N, C, 2) ideal (undistorted) pixels and (N, C) weights.
+
     Weighted linear least squares on the DLT rows with the point's last coordinate fixed to 1,
     solved through 3 × 3 normal equations for all points at once: far faster than N SVDs, which
-    matters because the rig refinement triangulates every point at every cost evaluation. A track
-    needs two views of nonzero weight.
+    matters because the rig refinement triangulates every point at every cost evaluation, and
+    differentiable (the rig refinement's Jacobian is taken through it). A track needs two views of
+    nonzero weight.
     """
     rows_x = pixels[..., 0, None] * P[None, :, 2] - P[None, :, 0]  # (N, C, 4)
     rows_y = pixels[..., 1, None] * P[None, :, 2] - P[None, :, 1]
-    rows = np.concatenate([rows_x, rows_y], axis=1) * np.concatenate([weights, weights], axis=1)[..., None]
+    rows = torch.cat([rows_x, rows_y], dim=1) * torch.cat([weights, weights], dim=1)[..., None]
     A, b = rows[..., :3], -rows[..., 3]
-    normal = np.einsum("nki,nkj->nij", A, A)
-    return np.linalg.solve(normal, np.einsum("nki,nk->ni", A, b)[..., None])[..., 0]
+    normal = A.transpose(1, 2) @ A
+    return torch.linalg.solve(normal, (A.transpose(1, 2) @ b[..., None]))[..., 0]
 
 
 def ideal_pixels(pixels: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
