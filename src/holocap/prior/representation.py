@@ -22,6 +22,7 @@ prior serves both.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import roma
 import torch
@@ -122,32 +123,49 @@ class Skeleton:
         return 6 * joints + 3 * (joints + len(self.points)) + 6 * joints
 
     # ------------------------------------------------------------ kinematics
+    @cached_property
+    def _levels(self) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """The bones by depth in the tree, the root alone first: per level, its bones' indices and
+        each one's parent's position in the level before (so forward kinematics runs one batched
+        product per level instead of one per bone: 13 levels against the body's 64 bones)."""
+        depth = [0] * len(self.bones)
+        for bone in range(1, len(self.bones)):
+            depth[bone] = depth[self.parents[bone]] + 1
+        levels = [[b for b in range(len(self.bones)) if depth[b] == d] for d in range(max(depth) + 1)]
+        return [(torch.tensor(level), torch.tensor([levels[d - 1].index(self.parents[b]) for b in level] if d else []))
+                for d, level in enumerate(levels)]
+
+    @cached_property
+    def _segment_chains(self) -> torch.Tensor:
+        """(M, S) bone indices of each segment, parent first, padded with B (the identity appended
+        after the B bones' rotations) to the longest segment's length S."""
+        longest = max(len(segment) for segment in self.segments)
+        return torch.tensor([list(segment) + [len(self.bones)] * (longest - len(segment)) for segment in self.segments])
+
     def features(self, root_rotation: torch.Tensor, rotations: torch.Tensor) -> torch.Tensor:
         """q for (N, 3, 3) root rotations and (N, B-1, 3, 3) local rotations of bones[1:]."""
         count = rotations.shape[0]
         local = torch.cat([root_rotation[:, None], rotations], dim=1)  # (N, B, 3, 3)
         heads = self.heads.to(rotations)
-        world_rot: list[torch.Tensor] = [local[:, 0]]
-        world_pos: list[torch.Tensor] = [heads[0].expand(count, 3)]
-        for bone in range(1, len(self.bones)):
-            parent = self.parents[bone]
-            g_parent = world_rot[parent]
-            world_rot.append(g_parent @ local[:, bone])
-            world_pos.append(world_pos[parent] + torch.einsum("nab,b->na", g_parent, heads[bone] - heads[parent]))
-        world_rot_t = torch.stack(world_rot, dim=1)
-        world_pos_t = torch.stack(world_pos, dim=1)
-        seg_local = []
-        for segment in self.segments:
-            rotation = local[:, segment[0]]
-            for index in segment[1:]:
-                rotation = rotation @ local[:, index]
-            seg_local.append(rotation)
-        seg_local_t = torch.stack(seg_local, dim=1)  # (N, M, 3, 3)
+        parents = torch.tensor(self.parents[1:])
+        offsets = torch.cat([heads[:1], heads[1:] - heads[parents]])  # (B, 3): each head from its parent's
+        level_rotations, level_positions = [local[:, :1]], [heads[:1].expand(count, 1, 3)]
+        for level, parent in self._levels[1:]:
+            parent_rotation = level_rotations[-1][:, parent]
+            level_rotations.append(parent_rotation @ local[:, level])
+            level_positions.append(level_positions[-1][:, parent] + (parent_rotation @ offsets[level, :, None])[..., 0])
+        inverse = torch.argsort(torch.cat([level for level, _ in self._levels]))
+        world_rot_t = torch.cat(level_rotations, dim=1)[:, inverse]  # (N, B, 3, 3)
+        world_pos_t = torch.cat(level_positions, dim=1)[:, inverse]  # (N, B, 3)
+        chains = self._segment_chains
+        padded = torch.cat([local, torch.eye(3, dtype=local.dtype).expand(count, 1, 3, 3)], dim=1)
+        seg_local_t = padded[:, chains[:, 0]]  # (N, M, 3, 3)
+        for step in range(1, chains.shape[1]):
+            seg_local_t = seg_local_t @ padded[:, chains[:, step]]
         heads_idx = [segment[0] for segment in self.segments]
         last_idx = [segment[-1] for segment in self.segments]
-        offsets = self.point_offsets.to(rotations)
         points = world_pos_t[:, self.point_bones] + torch.einsum(
-            "npab,pb->npa", world_rot_t[:, self.point_bones], offsets)
+            "npab,pb->npa", world_rot_t[:, self.point_bones], self.point_offsets.to(rotations))
         positions = torch.cat([world_pos_t[:, heads_idx], points], dim=1)
         return torch.cat([sixd(seg_local_t).flatten(1), positions.flatten(1),
                           sixd(world_rot_t[:, last_idx]).flatten(1)], dim=1)
