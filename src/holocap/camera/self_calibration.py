@@ -20,6 +20,7 @@ keeping the mean distance of the other camera centres to the reference one as it
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -133,9 +134,9 @@ def refine_rig(cameras: Cameras, pixels: np.ndarray, visible: np.ndarray, sigma:
     scale = np.r_[np.tile(np.r_[[1e-2] * 3, [1e-2 * baseline0] * 3], count), [1e-2] * focal_unknowns]
     # Finite differences: forward-mode differentiation (torch.func.jacfwd) through the batched
     # triangulation took 40 evaluations' time for a Jacobian of 25 unknowns, finite differences 26.
-    solution = least_squares(lambda x: residuals(as_tensor(x)).numpy(), x0, method="trf", x_scale=scale,
-                             max_nfev=max_evaluations)
-    with torch.no_grad():
+    with _torch_threads(1):
+        solution = least_squares(lambda x: residuals(as_tensor(x)).numpy(), x0, method="trf", x_scale=scale,
+                                 max_nfev=max_evaluations)
         K, R, t = unpack(as_tensor(solution.x))
         cost_before = float(0.5 * (residuals(as_tensor(x0)) ** 2).sum())
     dtype = cameras.dtype
@@ -143,6 +144,19 @@ def refine_rig(cameras: Cameras, pixels: np.ndarray, visible: np.ndarray, sigma:
                       image_size=cameras.image_size, time_offset=cameras.time_offset)
     return RigRefinement(refined, cost_before, float(solution.cost), len(tracks), int(visible.sum()),
                          int(solution.nfev))
+
+
+@contextmanager
+def _torch_threads(count: int):
+    """Torch's intra-op threads set to ``count`` inside the block. The adjustment's tensors (tens of
+    thousands of elements) are too small for a second thread to pay for waking it: one full
+    adjustment of the Pose2Sim demo's tracks took 1.65 s on one thread against 2.0-3.0 s on two."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(count)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
 
 
 def _mean_baseline(centres: torch.Tensor, reference: int) -> torch.Tensor:
