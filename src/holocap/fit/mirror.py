@@ -103,22 +103,24 @@ def reading_switches(world_pose: np.ndarray, labels: list[str]) -> np.ndarray:
     detector's 3D pose that its other reading avoids is a switch of reading. world_pose: (F, N, 3).
     """
     relative = np.zeros(len(world_pose), dtype=bool)
-    other = swapped_world_pose(world_pose, labels)
-    previous, state = None, False
-    for frame in range(len(world_pose)):
-        if np.isfinite(world_pose[frame]).all(-1).sum() < MIN_WORLD_POINTS:
-            continue
-        if previous is not None:
-            reading = other[frame] if state else world_pose[frame]
-            flipped = world_pose[frame] if state else other[frame]
-            kept, ok = _relative_rotations(previous[None], reading[None])
-            turned, ok_turned = _relative_rotations(previous[None], flipped[None])
-            angle = float(roma.rotmat_geodesic_distance(kept, torch.eye(3, dtype=torch.float64)[None])[0])
-            angle_turned = float(roma.rotmat_geodesic_distance(turned, torch.eye(3, dtype=torch.float64)[None])[0])
-            if ok[0] and ok_turned[0] and angle > np.radians(SWITCH_DEGREES) and angle_turned < angle:
-                state = not state
+    seen = np.flatnonzero(np.isfinite(world_pose).all(-1).sum(-1) >= MIN_WORLD_POINTS)
+    if len(seen) < 2:
+        return relative
+    readings = (world_pose, swapped_world_pose(world_pose, labels))
+    # The turn from either reading of each seen frame to either reading of the next seen one, all
+    # frames at once: turn[a, b] (frames - 1,) in radians and where it is defined.
+    turn, defined = {}, {}
+    for a in (0, 1):
+        for b in (0, 1):
+            rotation, defined[a, b] = _relative_rotations(readings[a][seen[:-1]], readings[b][seen[1:]])
+            turn[a, b] = roma.rotmat_geodesic_distance(rotation, torch.eye(3, dtype=torch.float64)[None]).numpy()
+    state = False
+    for pair, frame in enumerate(seen[1:]):
+        kept, other = int(state), int(not state)  # the previous frame was read as the state says
+        if (defined[kept, kept][pair] and defined[kept, other][pair] and turn[kept, kept][pair] > np.radians(SWITCH_DEGREES)
+                and turn[kept, other][pair] < turn[kept, kept][pair]):
+            state = not state
         relative[frame] = state
-        previous = other[frame] if state else world_pose[frame]
     return relative
 
 
