@@ -148,11 +148,14 @@ class PosePrior(torch.nn.Module):
     def load(cls, path: str | Path) -> "PosePrior":
         state = _load_checked(Path(path), FILE_FORMAT)
         try:
-            return cls(FlowDensity.from_state(state["body"]), FlowDensity.from_state(state["hand"]),
-                       JointLimits.from_state(state["limits"]), float(state["limit_weight"]),
-                       dict(state.get("metadata", {})))
+            prior = cls(FlowDensity.from_state(state["body"]), FlowDensity.from_state(state["hand"]),
+                        JointLimits.from_state(state["limits"]), float(state["limit_weight"]),
+                        dict(state.get("metadata", {})))
         except (KeyError, RuntimeError, TypeError, ValueError) as error:
             raise PriorFileError(f"{path}: malformed pose prior ({type(error).__name__}: {error})") from error
+        # A loaded prior is a constant of the fits that use it: without this every backward pass of
+        # a fit also computed (and accumulated) the gradient of the flows' 200k weights.
+        return prior.requires_grad_(False)
 
 
 def _save_atomic(state: dict, path: Path) -> None:
