@@ -1,7 +1,7 @@
 """Real-data benchmark: calibration-free capture of the Pose2Sim demo vs its Qualisys calibration.
 
     .venv/bin/python benchmarks/capture_pose2sim.py [--out out/pose2sim] [--reuse] [--no-time-offsets] [--temporal W]
-        [--same-lens] [--mirror-average]
+        [--same-lens] [--single-reading]
 
 Runs ``holocap capture`` on the 4 demo videos without their calibration (``--reuse`` reads an
 existing OUT/ instead; ``--same-lens`` tells it the four cameras are one model, as they are:
@@ -32,6 +32,7 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 os.environ.setdefault("HOLOCAP_CACHE_DIR", str(REPO / ".cache"))
 
+from detector_options import add_reading_options  # noqa: E402
 from holocap.camera import load_qualisys_calibration, triangulate_tracks, umeyama  # noqa: E402
 from holocap.fit.capture import Capture, CaptureOptions, capture_inputs  # noqa: E402
 from holocap.fit.solver import FitWeights  # noqa: E402
@@ -85,8 +86,7 @@ def main() -> None:
     parser.add_argument("--no-time-offsets", action="store_true", help="assume synchronised cameras")
     parser.add_argument("--temporal", type=float, default=None, help="FitWeights.temporal (default: the shipped one)")
     parser.add_argument("--same-lens", action="store_true", help="the four cameras are one model: one field of view")
-    parser.add_argument("--mirror-average", action="store_true",
-                        help="observe with MediaPipeHolistic(mirror_average=True): each frame read mirrored too")
+    add_reading_options(parser)
     arguments = parser.parse_args()
     videos = sorted((SAMPLE / "videos").glob("*.mp4"))
     model = HumanModel()

@@ -3,7 +3,7 @@
     .venv/bin/holocap synth --out out/synth_capture --scenes 2 --views 4 --frames 12 --res 384 \\
         --samples 4 --seed 20260101
     .venv/bin/python benchmarks/capture_synthetic.py out/synth_capture [--iterations 30] [--ablations] [--json F]
-        [--views 4,1] [--variants NAMES] [--mirror-average]
+        [--views 4,1] [--variants NAMES] [--single-reading]
 
 For every scene of a ``holocap synth`` dataset (the full benchmark set of
 ``benchmarks/synthetic/make_benchmark_set.py`` works too), MediaPipe Holistic observes each
@@ -27,9 +27,8 @@ relabelling, no self-calibration of the rig, no detector 3D term) and two diagno
 intrinsics (how much the field-of-view prior costs) and, with several views, the true cameras
 (the body's own error).
 
-Every view count is fitted on the same detections, one reading per frame unless ``--mirror-average``
-(each frame read mirrored too). ``holocap capture`` mirror-averages a single camera by default, so
-its one-view figures are those of ``--mirror-average``.
+Every view count is fitted on the same detections, mirror-averaged as by ``holocap capture``
+unless ``--single-reading``.
 """
 
 from __future__ import annotations
@@ -48,6 +47,7 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 os.environ.setdefault("HOLOCAP_CACHE_DIR", str(REPO / ".cache"))
 
+from detector_options import add_reading_options  # noqa: E402
 from holocap.camera import load_cameras_json, umeyama  # noqa: E402
 from holocap.fit.capture import CaptureOptions, body_height, default_priors, fit_observations  # noqa: E402
 from holocap.model import HumanModel, HumanParams  # noqa: E402
@@ -167,8 +167,7 @@ def main() -> None:
     parser.add_argument("--views", type=str, default=None, help="view counts to run, e.g. 4,1 (default: all)")
     parser.add_argument("--variants", type=str, default=None,
                         help="comma-separated variant names to run (default: full, and the ablations with --ablations)")
-    parser.add_argument("--mirror-average", action="store_true",
-                        help="observe with MediaPipeHolistic(mirror_average=True): each frame read mirrored too")
+    add_reading_options(parser)
     arguments = parser.parse_args()
     detector = MediaPipeHolistic(mirror_average=arguments.mirror_average)
     model = HumanModel()

@@ -1,6 +1,6 @@
 """What MediaPipe's detections on the synthetic renders allow at best, with the true cameras.
 
-    .venv/bin/python benchmarks/detection_bound_synthetic.py out/synth_small_v2 [--json F] [--mirror-average]
+    .venv/bin/python benchmarks/detection_bound_synthetic.py out/synth_small_v2 [--json F] [--single-reading]
 
 For every scene of a ``holocap.synth`` dataset, the detections that ``capture_synthetic.py``
 fits (MediaPipe Holistic) are compared with the renders' exact ground truth, using the true
@@ -40,6 +40,7 @@ REPO = Path(__file__).resolve().parents[1]
 os.environ.setdefault("HOLOCAP_CACHE_DIR", str(REPO / ".cache"))
 
 from capture_synthetic import procrustes_error, rig_rotation_error, view_folders  # noqa: E402
+from detector_options import add_reading_options  # noqa: E402
 from holocap.camera import load_cameras_json, refine_rig, triangulate_tracks  # noqa: E402
 from holocap.fit.capture import _as_tracks, _rig_visible  # noqa: E402
 from holocap.fit.mirror import mirror_permutation, relabel_swapped_readings, with_sides_exchanged  # noqa: E402
@@ -105,8 +106,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("dataset", type=Path)
     parser.add_argument("--json", type=Path, default=None, help="write every scene's figures here")
-    parser.add_argument("--mirror-average", action="store_true",
-                        help="detections of MediaPipeHolistic(mirror_average=True), as capture_synthetic.py --mirror-average")
+    add_reading_options(parser)
     arguments = parser.parse_args()
     detector = MediaPipeHolistic(mirror_average=arguments.mirror_average)
     model = HumanModel()

@@ -24,8 +24,9 @@ def test_capture_of_the_embedded_sample_writes_the_capture_folder(tmp_path, monk
     stages = {"observe", "initialise", "calibrate", "place on triangulation", "body", "refine", "world", "total"}
     # Two views: placed on the triangulated body (no placement stage); the self-calibrated rig is kept in stage 3.
     assert set(summary["timings_s"]) >= stages and "placement" not in summary["timings_s"]
-    # Two cameras: one reading per frame by default, and the summary says which detector it was.
-    assert summary["detector"].startswith("mediapipe_holistic/") and "mirror_average" not in summary["detector"]
+    # Every frame is also read mirrored by default, whatever the number of cameras, and the summary
+    # says which detector it was.
+    assert summary["detector"].startswith("mediapipe_holistic/") and "mirror_average" in summary["detector"]
     assert (out / "observations.npz").exists() and (out / "cameras.json").exists()
     assert (out / "export" / "capture.glb").stat().st_size > 1_000_000  # the animated, skinned mesh
     # A re-run of the same command reuses the finished fit; other options fit again.

@@ -88,7 +88,8 @@ def observe(
     mirror_average: bool | None = typer.Option(
         None, "--mirror-average/--single-reading",
         help="Also read every frame mirrored and average the two readings; σ grows where they disagree (twice "
-             "the detection time, docs/OBSERVE.md). Default: mirror-averaged for one camera, one reading for several."),
+             "the detection time, docs/OBSERVE.md). Default: mirror-averaged for one camera, one reading for several "
+             "(holocap capture mirror-averages any number)."),
 ) -> None:
     """Detect body, face and hand landmarks with σ in every frame of every camera (docs/OBSERVE.md).
 
@@ -234,10 +235,11 @@ def capture(
                                                 "kept as it is; cameras matched to inputs by name, else in order."),
     same_lens: bool = typer.Option(False, "--same-lens", help="All cameras are one make and model at one zoom: "
                                                               "their common field of view is estimated too."),
-    mirror_average: bool | None = typer.Option(
-        None, "--mirror-average/--single-reading",
-        help="Also read every frame mirrored and average the two readings; σ grows where they disagree (twice "
-             "the detection time, docs/OBSERVE.md). Default: mirror-averaged for one camera, one reading for several."),
+    mirror_average: bool = typer.Option(
+        True, "--mirror-average/--single-reading",
+        help="Also read every frame mirrored and average the two readings; σ grows where they disagree "
+             "(docs/OBSERVE.md). On the embedded sample it takes the cameras' focal error from -5.5% to -2%, "
+             "at twice the detection time."),
 ) -> None:
     """Capture the person: observe, initialise, calibrate, fit, and write OUT/ (docs/FORMAT.md).
 
@@ -249,7 +251,7 @@ def capture(
     from holocap.fit.capture import CaptureError, CaptureOptions, capture_inputs
     from holocap.io import InputError
     from holocap.model import HumanModel, LandmarkSetError
-    from holocap.observe.mediapipe_holistic import holistic_for
+    from holocap.observe.mediapipe_holistic import MediaPipeHolistic
 
     inputs = inputs or embedded_sample_videos()
     try:
@@ -258,7 +260,7 @@ def capture(
         options = CaptureOptions(iterations=iterations, height=height, window=window, overlap=overlap,
                                  cameras=cameras, same_lens=same_lens)
         result = capture_inputs(inputs, out, options, model=model, stop=stop,
-                                detector=holistic_for(len(inputs), mirror_average))
+                                detector=MediaPipeHolistic(mirror_average=mirror_average))
         animation = export_capture(out, "glb", model=model)  # what animators open first
     except (InputError, CaptureError, CameraFileError, LandmarkSetError, ExportError) as error:
         typer.echo(f"error: {error}", err=True)

@@ -897,8 +897,8 @@ def capture_inputs(inputs: list[Path], out: Path, options: CaptureOptions | None
     Writes ``observations.npz`` as soon as detection is done (detections are also cached per
     input, so an interrupted run resumes), then ``capture.npz``, ``cameras.json`` and
     ``summary.json``. ``stop`` limits every input to its first frames; ``detector`` (a
-    ``LandmarkDetector``) defaults to MediaPipe Holistic, mirror-averaged for one input
-    (``holocap.observe.mediapipe_holistic.holistic_for``).
+    ``LandmarkDetector``) defaults to MediaPipe Holistic, mirror-averaged (its cameras and body are
+    better for it, docs/BENCHMARKS.md, "Mirror averaging in capture").
     """
     from holocap.io import open_source
     from holocap.observe import observe
@@ -907,9 +907,9 @@ def capture_inputs(inputs: list[Path], out: Path, options: CaptureOptions | None
     sources = [open_source(path) for path in inputs]  # bad paths fail before any work
     observe_start = time.perf_counter()
     if detector is None:
-        from holocap.observe.mediapipe_holistic import holistic_for
+        from holocap.observe.mediapipe_holistic import MediaPipeHolistic
 
-        detector = holistic_for(len(inputs))
+        detector = MediaPipeHolistic(mirror_average=True)
     observations, report = observe(inputs, detector, stop=stop, progress=progress)
     observe_seconds = time.perf_counter() - observe_start
     out.mkdir(parents=True, exist_ok=True)

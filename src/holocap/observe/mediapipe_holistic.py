@@ -199,12 +199,13 @@ class MediaPipeHolistic(LandmarkDetector):
 
 
 def holistic_for(camera_count: int, mirror_average: bool | None = None, **options) -> MediaPipeHolistic:
-    """MediaPipe Holistic for a recording of ``camera_count`` cameras (``options``: the other
+    """MediaPipe Holistic for ``holocap observe`` of ``camera_count`` cameras (``options``: the other
     arguments of ``MediaPipeHolistic``). ``mirror_average`` None: mirror-averaged for one camera,
     where it costs seconds and gains most (synthetic single-view PA-MPJPE 85.2 -> 78.6 mm), one
-    reading for several, where the demo's cameras improve too (focal error -5.5% -> -2%) but
-    detection takes twice as long (14.6 -> 28.9 s for 4 x 100 frames; docs/BENCHMARKS.md, "Mirror
-    averaging in capture")."""
+    reading for several, which keeps detection at 29 view-frames/s instead of 15 (the demo's 4 x 100
+    frames; docs/BENCHMARKS.md, "Mirror averaging"). ``holocap capture`` mirror-averages any number
+    of cameras: its cameras gain (the demo's focal error -5.5% -> -2%) and the whole capture still
+    fits its minute."""
     return MediaPipeHolistic(mirror_average=camera_count == 1 if mirror_average is None else mirror_average, **options)
 
 
