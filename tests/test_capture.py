@@ -222,15 +222,13 @@ def test_time_offsets_are_applied_only_where_the_geometry_agrees(model, generato
 
 def test_the_detector_3d_pose_holds_the_articulation_of_a_single_view_only(model, generator):
     # 6 px of detection noise: one view lets the fit bend the limbs along its rays to follow it,
-    # the detector's (here exact) 3D pose holds them. (At 4 px the gap, 8.4 vs 9.2 mm, was within
-    # reach of the fit's rounding-level chaos.)
-    observations, cameras, truth, sets = synthetic_capture_problem(model, generator, frames=3, noise_px=6.0)
-    sizes = cameras.image_size.numpy()
+    # the detector's (here exact) 3D pose holds them. Over three motions, since on one the gap is
+    # within reach of the fit's chaos: the held / free error ratio of one motion ranged 0.70-0.91
+    # over 7 motions fitted with two PnP solvers (mean 0.80), and the solver alone moved one from
+    # 0.87 to 0.91 (a scratch scan).
     joints = body_joint_set()
-    with torch.no_grad():
-        expected = model(truth, landmark_sets=[joints], vertices=False).landmarks["body_joints"].double()
 
-    def single_view(weight: float):
+    def single_view(observations, sizes, expected, weight: float):
         options = CaptureOptions(iterations=15, estimate_time_offsets=False, weights=FitWeights(detector_pose=weight))
         capture = fit_observations(model, observations.select_cameras([0]), sizes[:1], landmark_sets=sets,
                                    options=options)
@@ -242,10 +240,18 @@ def test_the_detector_3d_pose_holds_the_articulation_of_a_single_view_only(model
             errors.append(float((scale * found @ rotation.T + translation - true).norm(dim=-1).mean()))
         return capture, float(np.mean(errors))
 
-    held, held_error = single_view(1.0e3)
-    free, free_error = single_view(0.0)
-    assert all("detector_pose" in stage["terms"] for stage in held.summary["stages"])
-    assert held_error < 0.9 * free_error, (held_error, free_error)  # measured 10.3 vs 11.8 mm
+    held_errors, free_errors = [], []
+    for _ in range(3):
+        observations, cameras, truth, sets = synthetic_capture_problem(model, generator, frames=3, noise_px=6.0)
+        sizes = cameras.image_size.numpy()
+        with torch.no_grad():
+            expected = model(truth, landmark_sets=[joints], vertices=False).landmarks["body_joints"].double()
+        held, held_error = single_view(observations, sizes, expected, 1.0e3)
+        _, free_error = single_view(observations, sizes, expected, 0.0)
+        assert all("detector_pose" in stage["terms"] for stage in held.summary["stages"])
+        held_errors.append(held_error)
+        free_errors.append(free_error)
+    assert np.mean(held_errors) < 0.9 * np.mean(free_errors), (held_errors, free_errors)
     multi = fit_observations(model, observations, sizes, landmark_sets=sets,
                              options=CaptureOptions(iterations=15, estimate_time_offsets=False))
     assert all("detector_pose" not in stage["terms"] for stage in multi.summary["stages"])

@@ -183,3 +183,38 @@ def test_the_detector_pose_energy_sees_articulation_only():
     partial = detector_pose_energy(bent, targets, weights)
     partial.backward()
     assert partial < energy and torch.isfinite(bent.grad).all()
+
+
+def test_the_eyelid_energy_pushes_a_lid_out_of_the_eyeball(model):
+    from holocap.fit.energies import eyelid_energy
+    from holocap.model.eyes import eye_contact
+
+    contact = eye_contact(model)
+    start = torch.zeros(1, len(model.expression_labels))
+    start[0, [model.expression_labels.index(name) for name in
+              ("eyeBlinkLeft", "eyeSquintLeft", "cheekSquintLeft", "browDownLeft")]] = 1.0
+    expression = start.clone().requires_grad_(True)
+    allowance = torch.as_tensor(contact.allowance)
+    params = model.neutral_params(1)
+
+    def energy():
+        output = model(params.replace(expression=expression), landmark_sets=[contact.eyeballs, contact.eyelids],
+                       vertices=False, validate=False)  # the fit's expression barrier is left out here
+        return 1e6 * eyelid_energy(contact.penetration(output.landmarks["eyeballs"], output.landmarks["eyelids"]),
+                                   allowance)
+
+    before = float(energy())
+    assert before > 1e-2  # 49 lid vertices up to 0.4 mm beyond their allowance
+    optimizer = torch.optim.LBFGS([expression], max_iter=20, line_search_fn="strong_wolfe")
+
+    def closure():
+        optimizer.zero_grad()
+        value = energy()
+        value.backward()
+        return value
+
+    optimizer.step(closure)
+    assert float(energy()) < 0.01 * before
+    # It moves the expressions that push the lid in, by a little: the lid leaves the eyeball, the
+    # face keeps its expression.
+    assert (expression.detach() - start).abs().max() < 0.5

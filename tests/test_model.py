@@ -266,3 +266,33 @@ def test_the_symmetry_edits_answer_real_asymmetries_of_annys_targets(model):
             residual, size = mirror_residual(local[2 * index], local[2 * index + 1])
             shares.append(residual / size)
     assert len(shares) == 7 and max(shares) > 0.3
+
+
+def test_the_eye_contact_spheres_follow_the_eyeballs_and_allow_the_artists_shapes(model, generator):
+    from holocap.model.eyes import _sphere, eye_contact
+
+    contact = eye_contact(model)
+    assert len(contact.eyelids) == 128 and np.bincount(contact.lid_eye).tolist() == [64, 64]
+    params = random_params(model, 3, generator).replace(eye_pose=0.4 * torch.randn(3, 2, 3, generator=generator))
+    with torch.no_grad():
+        output = model(params, landmark_sets=[contact.eyeballs, contact.eyelids])
+    centres, radii = contact.spheres(output.landmarks["eyeballs"])
+    for frame in range(3):
+        for side, eye in enumerate(("eye.L", "eye.R")):
+            centre, radius = _sphere(output.vertices[frame, model.eyeball_vertices[eye]].double().numpy())
+            assert np.linalg.norm(centre - centres[frame, side].numpy()) < 5e-5  # metres: the centre follows
+            assert abs(radius - float(radii[frame, side])) < 2e-4
+    # The neutral face and every single expression at full weight stay within their allowance;
+    # a blink squeezed further by squint, cheek and brow goes beyond it.
+    expressions = len(model.expression_labels)
+    neutral = model.neutral_params(expressions + 1)
+    combined = torch.zeros(1, expressions)
+    combined[0, [model.expression_labels.index(name) for name in
+                 ("eyeBlinkLeft", "eyeSquintLeft", "cheekSquintLeft", "browDownLeft")]] = 1.0
+    neutral = neutral.replace(expression=torch.cat([torch.eye(expressions), combined]),
+                              body_shape=neutral.body_shape)
+    with torch.no_grad():
+        output = model(neutral, landmark_sets=[contact.eyeballs, contact.eyelids])
+    excess = contact.penetration(output.landmarks["eyeballs"], output.landmarks["eyelids"]) - torch.as_tensor(
+        contact.allowance, dtype=torch.float32)
+    assert excess[:-1].max() < 1e-5 and excess[-1].max() > 2e-4

@@ -31,6 +31,7 @@ from holocap.fit.world import apply_alignment, floor_alignment
 from holocap.model import HumanModel, HumanParams, LandmarkSet, packaged_landmark_set
 from holocap.model.params import PARAM_GROUP_BY_NAME
 from holocap.model.body_joints import body_joint_set
+from holocap.model.eyes import EyeContact, eye_contact
 from holocap.atomic import write_text_atomic
 from holocap.npzfile import read_npz, write_npz_atomic
 from holocap.observe import Observations
@@ -368,7 +369,7 @@ def fit_observations(model: HumanModel, observations: Observations, image_sizes:
     body_shape = (shape_for_height(model, options.height) if options.height is not None
                   else model.neutral_params(1).body_shape)
     span = _SpanProblem(model, landmark_sets, priors, options, K, reference, image_sizes, progress,
-                        timings, warnings_list)
+                        timings, warnings_list, eye_contact(model))
     window = options.window
     if window is None or frames <= window:
         fitted = span.fit(observations, body_shape, cameras=known_rig, offset_check=offset_check)
@@ -480,6 +481,7 @@ class _SpanProblem:
     progress: object
     timings: dict
     warnings: list[str]
+    eyes: EyeContact
 
     def fit(self, observations: Observations, body_shape: torch.Tensor, cameras: Cameras | None = None,
             fixed_shape: bool = False, frame_gap: float = 1.0, offset_check: _OffsetCheck | None = None) -> _SpanFit:
@@ -569,7 +571,7 @@ class _SpanProblem:
         # without the term, 70.6 mm with it; docs/BENCHMARKS.md).
         detector_pose = _detector_pose_targets(observations, self.landmark_sets) if count == 1 else None
         fit = SequenceFit(self.model, self.landmark_sets, observations, cameras, initial, self.priors,
-                          weights, reference_camera=reference, detector_pose=detector_pose)
+                          weights, reference_camera=reference, detector_pose=detector_pose, eyes=self.eyes)
         reports: list[StageReport] = []
         for stage in default_stages(count, options.iterations) if options.optimise else []:
             if placed_on_points and stage.name == "placement":

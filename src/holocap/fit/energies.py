@@ -110,3 +110,17 @@ def detector_pose_energy(points: torch.Tensor, targets: torch.Tensor, weights: t
                                                                   compute_scaling=True)
     aligned = scale[:, None, None] * source @ rotation.transpose(-1, -2) + translation[:, None]
     return (weight * ((aligned - target) ** 2).sum(-1)).sum()
+
+
+def eyelid_energy(penetration: torch.Tensor, allowance: torch.Tensor) -> torch.Tensor:
+    """E_eyes = Σ_{f,v} max(0, d_fv − a_v)²: eyelid vertices sunk into their eyeball's sphere deeper
+    than the model's own shapes sink them (the paper's eyelid/eyeball part of E_intsct).
+
+    Args:
+        penetration: (F, V) metres each eyelid vertex lies inside its eyeball's sphere
+            (``holocap.model.eyes.EyeContact.penetration``).
+        allowance: (V,) metres it may (``EyeContact.allowance``: the deepest Anny's artists made it).
+    Returns:
+        () energy (m²).
+    """
+    return (torch.relu(penetration - allowance.to(penetration)) ** 2).sum()

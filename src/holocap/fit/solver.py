@@ -26,9 +26,10 @@ import roma
 import torch
 
 from holocap.camera import Cameras
-from holocap.fit.energies import (camera_drift_energy, detector_pose_energy, landmark_energy, landmark_spread,
-                                  temporal_energy)
+from holocap.fit.energies import (camera_drift_energy, detector_pose_energy, eyelid_energy, landmark_energy,
+                                  landmark_spread, temporal_energy)
 from holocap.model import HumanModel, HumanParams, LandmarkSet
+from holocap.model.eyes import EyeContact
 from holocap.model.human_model import NUM_PHENOTYPES
 from holocap.observe import Observations
 
@@ -55,6 +56,9 @@ class FitWeights:
     # Per m² of articulation away from the detector's 3D pose (``detector_pose_energy``; single-view
     # captures). Synthetic 1-view PA-MPJPE 90.0 / 85.3 / 84.7 mm at 0 / 1000 / 3000 (docs/BENCHMARKS.md).
     detector_pose: float = 1.0e3
+    # Per m² of eyelid sunk into its eyeball beyond the model's own shapes (``eyelid_energy``): a
+    # millimetre costs as much as one landmark √2 σ off.
+    eyelids: float = 1.0e6
     priors: dict[str, float] = field(default_factory=lambda: {"pose": 1.0, "shape": 1.0, "expression": 1.0})
     robust_scale: float | None = 3.0  # Cauchy scale on σ-normalised residuals; None for plain least squares
 
@@ -173,13 +177,17 @@ class SequenceFit(ParamsOptimizer):
         detector_pose: optional (indices (P,) into the concatenated landmarks, targets (F, C, P, 3),
             weights (F, C, P)): each view's detected 3D pose of those landmarks, for the
             ``detector_pose`` term.
+        eyes: the eyes' contact geometry (``holocap.model.eyes.eye_contact``) for the ``eyelids``
+            term; None leaves it out.
     """
 
     def __init__(self, model: HumanModel, landmark_sets: Sequence[LandmarkSet], observations: Observations,
                  cameras: Cameras, initial: HumanParams, priors: dict[str, Prior] | None = None,
                  weights: FitWeights | None = None, reference_camera: int = 0,
-                 detector_pose: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None) -> None:
+                 detector_pose: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
+                 eyes: EyeContact | None = None) -> None:
         self.landmark_sets = list(landmark_sets)
+        self.eyes = eyes
         for landmark_set, (name, count) in zip(self.landmark_sets, observations.landmark_sets, strict=True):
             if len(landmark_set) != count:
                 raise ValueError(f"landmark set '{landmark_set.name}' has {len(landmark_set)} points, "
@@ -222,12 +230,22 @@ class SequenceFit(ParamsOptimizer):
     # --------------------------------------------------------------------- energy
     def landmarks(self, params: HumanParams) -> torch.Tensor:
         """(F, L, 3) model landmarks in the observations' order."""
-        output = self.model(params, landmark_sets=self.landmark_sets, vertices=False, validate=False)
-        return torch.cat([output.landmarks[s.name] for s in self.landmark_sets], dim=1)
+        return self._posed(params, eyes=False)[0]
+
+    def _posed(self, params: HumanParams, eyes: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The landmarks (``landmarks``) and, with ``eyes``, the eyelids' penetration (F, V) into
+        the eyeballs, from one pass of the model."""
+        extra = [self.eyes.eyeballs, self.eyes.eyelids] if eyes else []
+        output = self.model(params, landmark_sets=self.landmark_sets + extra, vertices=False, validate=False)
+        points = torch.cat([output.landmarks[s.name] for s in self.landmark_sets], dim=1)
+        if not eyes:
+            return points, None
+        return points, self.eyes.penetration(output.landmarks["eyeballs"], output.landmarks["eyelids"])
 
     def energy(self) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         params = self.params()
-        points = self.landmarks(params)
+        with_eyes = self.eyes is not None and self.weights.eyelids > 0
+        points, penetration = self._posed(params, with_eyes)
         K, R, t = self.camera_tensors()
         terms = {
             "landmarks": landmark_energy(points, K, R, t, self.base_cameras.dist, self.mean, self.sigma, self.visible,
@@ -240,6 +258,9 @@ class SequenceFit(ParamsOptimizer):
             indices, targets, target_weights = self.detector_pose
             terms["detector_pose"] = self.weights.detector_pose * detector_pose_energy(points[:, indices], targets,
                                                                                          target_weights)
+        if with_eyes:
+            terms["eyelids"] = self.weights.eyelids * eyelid_energy(penetration,
+                                                                    torch.as_tensor(self.eyes.allowance))
         terms.update(self.prior_terms(params))
         return sum(terms.values()), terms
 

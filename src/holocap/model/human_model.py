@@ -243,6 +243,7 @@ class HumanModel(torch.nn.Module):
         expression_blendshapes = self._symmetrised(blendshapes[self._expression_columns], self.expression_labels)
 
         eyeball_vertices = self._eyeball_vertex_sets(anny_model)
+        self.eyeball_vertices = eyeball_vertices  # eye bone -> (72,) vertex indices of its eyeball
         all_eyeball = np.concatenate(list(eyeball_vertices.values()))
         expression_blendshapes[:, torch.as_tensor(all_eyeball)] = 0.0
         moved = (expression_blendshapes.abs().amax(dim=(0, 2)) > 0).nonzero().flatten()
