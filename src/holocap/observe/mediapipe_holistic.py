@@ -204,8 +204,9 @@ def holistic_for(camera_count: int, mirror_average: bool | None = None, **option
     where it costs seconds and gains most (synthetic single-view PA-MPJPE 85.2 -> 78.6 mm), one
     reading for several, which keeps detection at 29 view-frames/s instead of 15 (the demo's 4 x 100
     frames; docs/BENCHMARKS.md, "Mirror averaging"). ``holocap capture`` mirror-averages any number
-    of cameras: its cameras gain (the demo's focal error -5.5% -> -2%) and the whole capture still
-    fits its minute."""
+    of cameras: its cameras gain (the demo's focal error -5.5% -> -2%), and since the fit was made
+    faster the demo's whole capture takes 56-61 s with it (docs/BENCHMARKS.md, "One mode for the
+    cameras and the minute")."""
     return MediaPipeHolistic(mirror_average=camera_count == 1 if mirror_average is None else mirror_average, **options)
 
 
