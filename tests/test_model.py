@@ -269,7 +269,9 @@ def test_the_symmetry_edits_answer_real_asymmetries_of_annys_targets(model):
 
 
 def test_the_eye_contact_spheres_follow_the_eyeballs_and_allow_the_artists_shapes(model, generator):
-    from holocap.model.eyes import _sphere, eye_contact
+    from trimesh.nsphere import fit_nsphere
+
+    from holocap.model.eyes import eye_contact
 
     contact = eye_contact(model)
     assert len(contact.eyelids) == 128 and np.bincount(contact.lid_eye).tolist() == [64, 64]
@@ -279,7 +281,7 @@ def test_the_eye_contact_spheres_follow_the_eyeballs_and_allow_the_artists_shape
     centres, radii = contact.spheres(output.landmarks["eyeballs"])
     for frame in range(3):
         for side, eye in enumerate(("eye.L", "eye.R")):
-            centre, radius = _sphere(output.vertices[frame, model.eyeball_vertices[eye]].double().numpy())
+            centre, radius, _ = fit_nsphere(output.vertices[frame, model.eyeball_vertices[eye]].double().numpy())
             assert np.linalg.norm(centre - centres[frame, side].numpy()) < 5e-5  # metres: the centre follows
             assert abs(radius - float(radii[frame, side])) < 2e-4
     # The neutral face and every single expression at full weight stay within their allowance;

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from trimesh.nsphere import fit_nsphere
 
 from holocap.model.human_model import EYE_BONES, HumanModel
 from holocap.model.landmarks import LandmarkSet
@@ -64,15 +65,6 @@ class EyeContact:
         return radii[:, eye] - (eyelid_points - centres[:, eye]).norm(dim=-1)
 
 
-def _sphere(points: np.ndarray) -> tuple[np.ndarray, float]:
-    """Least-squares sphere through (N, 3) points: centre (3,) and radius."""
-    # |p|² = 2 c·p + (r² − |c|²) is linear in c and that constant.
-    A = np.concatenate([2.0 * points, np.ones((len(points), 1))], axis=1)
-    solution = np.linalg.lstsq(A, (points ** 2).sum(1), rcond=None)[0]
-    centre = solution[:3]
-    return centre, float(np.sqrt(solution[3] + centre @ centre))
-
-
 def _centre_as_affine_combination(points: np.ndarray, centre: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """4 of the sphere's points (indices into ``points``) spread around it, and the weights (summing
     to 1) that combine them into ``centre``: a tetrahedron of extreme points, well conditioned."""
@@ -95,7 +87,7 @@ def eye_contact(model: HumanModel, band: float = EYELID_BAND_M, max_points: int 
     eyeball_indices, eyeball_weights, depth = [], [], []
     for eye in EYE_BONES:
         indices = model.eyeball_vertices[eye]
-        chosen, weights = _centre_as_affine_combination(vertices[0, indices], _sphere(vertices[0, indices])[0])
+        chosen, weights = _centre_as_affine_combination(vertices[0, indices], fit_nsphere(vertices[0, indices])[0])
         corners = indices[chosen]
         eyeball_indices += [corners] + [np.full(4, vertex) for vertex in corners]
         eyeball_weights += [weights] + [np.eye(4)[0]] * 4
