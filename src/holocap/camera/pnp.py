@@ -95,7 +95,8 @@ def solve_pnp(
             iterationsCount=max_iterations, reprojectionError=reprojection_error_px,
             # P3P rather than EPnP: its 4-point samples need fewer draws than EPnP's 5 for the same
             # confidence, each cheaper: 0.44 vs 2.13 s for the 250 poses of the Pose2Sim demo's
-            # initialisation (57% inliers), the refined poses alike.
+            # initialisation (57% inliers; a scratch measurement). The poses differ (RANSAC keeps
+            # other inliers), the demo's rig after the bundle adjustment does not (docs/BENCHMARKS.md).
             confidence=confidence, flags=cv2.SOLVEPNP_P3P,
         )
         inliers = np.zeros(len(world), dtype=bool)

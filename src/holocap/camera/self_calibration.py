@@ -133,7 +133,8 @@ def refine_rig(cameras: Cameras, pixels: np.ndarray, visible: np.ndarray, sigma:
     x0 = np.zeros(6 * count + focal_unknowns)
     scale = np.r_[np.tile(np.r_[[1e-2] * 3, [1e-2 * baseline0] * 3], count), [1e-2] * focal_unknowns]
     # Finite differences: forward-mode differentiation (torch.func.jacfwd) through the batched
-    # triangulation took 40 evaluations' time for a Jacobian of 25 unknowns, finite differences 26.
+    # triangulation took 40 evaluations' time for a Jacobian of 25 unknowns, finite differences 26
+    # (a scratch measurement).
     with _torch_threads(1):
         solution = least_squares(lambda x: residuals(as_tensor(x)).numpy(), x0, method="trf", x_scale=scale,
                                  max_nfev=max_evaluations)
@@ -150,7 +151,8 @@ def refine_rig(cameras: Cameras, pixels: np.ndarray, visible: np.ndarray, sigma:
 def _torch_threads(count: int):
     """Torch's intra-op threads set to ``count`` inside the block. The adjustment's tensors (tens of
     thousands of elements) are too small for a second thread to pay for waking it: one full
-    adjustment of the Pose2Sim demo's tracks took 1.65 s on one thread against 2.0-3.0 s on two."""
+    adjustment of the Pose2Sim demo's tracks took 1.65 s on one thread against 2.0-3.0 s on two
+    (a scratch measurement, docs/BENCHMARKS.md)."""
     previous = torch.get_num_threads()
     torch.set_num_threads(count)
     try:

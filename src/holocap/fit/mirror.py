@@ -170,7 +170,8 @@ def swapped_readings(observations: Observations, landmark_sets: list[LandmarkSet
         return np.array(list(counts)).reshape(-1, 2).sum(0)
 
     # The robust estimates run in threads: OpenCV releases the GIL and each estimate is
-    # deterministic, so the answer is the same (the Pose2Sim demo's 18 took 0.73 s instead of 1.56).
+    # deterministic, so the answer is the same (the Pose2Sim demo's 18 took 0.73 s instead of 1.56;
+    # a scratch measurement, docs/BENCHMARKS.md).
     with ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
         for camera in range(count):
             if camera != reference:

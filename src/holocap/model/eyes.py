@@ -112,7 +112,8 @@ def eye_contact(model: HumanModel, band: float = EYELID_BAND_M, max_points: int 
     rest = depth_of_eye[0]
     reach = rest + np.clip(depth_of_eye[1:] - rest, 0.0, None).sum(0)
     # Per eye, the vertices that could go deepest beyond what they are allowed (a few hundred per
-    # eye would slow the fit: 900 made the Pose2Sim demo's body stages half again as slow).
+    # eye would slow the fit: 900 made the Pose2Sim demo's body stages half again as slow,
+    # docs/BENCHMARKS.md).
     risk = np.where(moving & (deepest > -band), reach - np.maximum(deepest, 0.0), -np.inf)
     lids = np.sort(np.concatenate([
         [v for v in np.argsort(-np.where(nearest_eye == eye, risk, -np.inf))[:max_points] if risk[v] > REACH_MARGIN_M]
