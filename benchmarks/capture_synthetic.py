@@ -15,7 +15,8 @@ truth, in mm:
   similarity per sequence — fitted on the estimated camera centres onto the true ones — maps
   it onto the ground truth, and the MPJPE is measured without any per-frame alignment;
 * every view count: PA-MPJPE (per-frame Procrustes) and the pelvis-aligned MPJPE, the latter in
-  the reference camera's frame; PA-MPVPE of the whole mesh and of body, hands and face (the head),
+  the reference camera's frame, with the acceleration error of those pelvis-aligned joints (the
+  mean distance of their second differences from the truth's, mm per frame², a measure of jitter); PA-MPVPE of the whole mesh and of body, hands and face (the head),
   each region aligned on its own;
 * with several views, the largest error of the cameras' rotations relative to the reference camera;
   with any, the largest focal-length error (%) and the fitted height's error (%) against the
@@ -89,8 +90,11 @@ def errors(estimate: np.ndarray, truth: np.ndarray, world: tuple | None, estimat
         result["mpjpe_camera_aligned"] = float(np.linalg.norm(mapped - truth, axis=-1).mean() * 1000)
     result["pa_mpjpe"] = procrustes_error(estimate, truth)
     offset = estimate_in_camera[:, :1] - truth_in_camera[:, :1]
-    result["pelvis_aligned_mpjpe"] = float(np.linalg.norm(estimate_in_camera - offset - truth_in_camera,
-                                                          axis=-1).mean() * 1000)
+    aligned = estimate_in_camera - offset
+    result["pelvis_aligned_mpjpe"] = float(np.linalg.norm(aligned - truth_in_camera, axis=-1).mean() * 1000)
+    if len(aligned) >= 3:  # jitter: the joints' second differences against the truth's (mm / frame²)
+        result["acceleration_error"] = float(np.linalg.norm(np.diff(aligned, 2, axis=0)
+                                                            - np.diff(truth_in_camera, 2, axis=0), axis=-1).mean() * 1000)
     return result
 
 
@@ -227,7 +231,7 @@ def main() -> None:
                           + ", ".join(f"{k} {v:.1f}" for k, v in result.items() if isinstance(v, float)), flush=True)
     if arguments.json is not None:
         arguments.json.write_text(json.dumps([row for rows in table.values() for row in rows], indent=1))
-    keys = ["mpjpe_camera_aligned", "pa_mpjpe", "pelvis_aligned_mpjpe", "pa_mpvpe_full", "pa_mpvpe_body",
+    keys = ["mpjpe_camera_aligned", "pa_mpjpe", "pelvis_aligned_mpjpe", "acceleration_error", "pa_mpvpe_full", "pa_mpvpe_body",
             "pa_mpvpe_hands", "pa_mpvpe_face", "rig_rotation_max_deg", "focal_error_max_percent", "height_error_percent"]
     print("| views | variant | " + " | ".join(keys) + " | sequences |")
     print("|---:|---|" + "---:|" * (len(keys) + 1))
