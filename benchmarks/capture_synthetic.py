@@ -3,7 +3,7 @@
     .venv/bin/holocap synth --out out/synth_capture --scenes 2 --views 4 --frames 12 --res 384 \\
         --samples 4 --seed 20260101
     .venv/bin/python benchmarks/capture_synthetic.py out/synth_capture [--iterations 30] [--ablations] [--json F]
-        [--views 4,1] [--variants NAMES] [--single-reading]
+        [--views 4,1] [--variants NAMES] [--temporal W] [--single-reading]
 
 For every scene of a ``holocap synth`` dataset (the full benchmark set of
 ``benchmarks/synthetic/make_benchmark_set.py`` works too), MediaPipe Holistic observes each
@@ -51,6 +51,7 @@ os.environ.setdefault("HOLOCAP_CACHE_DIR", str(REPO / ".cache"))
 from detector_options import add_reading_options  # noqa: E402
 from holocap.camera import load_cameras_json, umeyama  # noqa: E402
 from holocap.fit.capture import CaptureOptions, body_height, default_priors, fit_observations  # noqa: E402
+from holocap.fit.solver import FitWeights  # noqa: E402
 from holocap.model import HumanModel, HumanParams  # noqa: E402
 from holocap.model.body_joints import body_joint_set  # noqa: E402
 from holocap.observe import MediaPipeHolistic, observe  # noqa: E402
@@ -137,10 +138,11 @@ def rig_rotation_error(estimated, true, reference: str) -> float:
     return float(np.degrees(roma.rotmat_geodesic_distance(found, expected).max()))
 
 
-def variants(observations, cameras, chosen: list[int], iterations: int, priors: dict, ablations: bool):
-    """(name, observations, options, priors) per run: the full method, and with ``ablations`` the paper's
-    ablations plus the diagnostics."""
-    full = CaptureOptions(iterations=iterations, estimate_time_offsets=False)
+def variants(observations, cameras, chosen: list[int], iterations: int, priors: dict, ablations: bool,
+             weights: FitWeights):
+    """(name, observations, options, priors) per run: the full method (with ``weights``), and with
+    ``ablations`` the paper's ablations plus the diagnostics."""
+    full = CaptureOptions(iterations=iterations, estimate_time_offsets=False, weights=weights)
     yield "full", observations, full, priors
     if not ablations:
         return
@@ -171,6 +173,7 @@ def main() -> None:
     parser.add_argument("--views", type=str, default=None, help="view counts to run, e.g. 4,1 (default: all)")
     parser.add_argument("--variants", type=str, default=None,
                         help="comma-separated variant names to run (default: full, and the ablations with --ablations)")
+    parser.add_argument("--temporal", type=float, default=None, help="FitWeights.temporal (default: the shipped one)")
     add_reading_options(parser)
     arguments = parser.parse_args()
     detector = MediaPipeHolistic(mirror_average=arguments.mirror_average)
@@ -199,7 +202,8 @@ def main() -> None:
                 sizes = cameras.image_size.numpy()[chosen]
                 for name, observed, options, used_priors in variants(
                         subset, cameras, chosen, arguments.iterations, priors,
-                        (arguments.ablations and count in (len(names), 1)) or arguments.variants is not None):
+                        (arguments.ablations and count in (len(names), 1)) or arguments.variants is not None,
+                        FitWeights() if arguments.temporal is None else FitWeights(temporal=arguments.temporal)):
                     if arguments.variants is not None and name not in arguments.variants.split(","):
                         continue
                     try:
