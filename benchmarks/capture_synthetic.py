@@ -3,7 +3,7 @@
     .venv/bin/holocap synth --out out/synth_capture --scenes 2 --views 4 --frames 12 --res 384 \\
         --samples 4 --seed 20260101
     .venv/bin/python benchmarks/capture_synthetic.py out/synth_capture [--iterations 30] [--ablations] [--json F]
-        [--views 4,1] [--variants NAMES] [--temporal W] [--single-reading]
+        [--views 4,1] [--variants NAMES] [--temporal W] [--glitches SHARE] [--single-reading]
 
 For every scene of a ``holocap synth`` dataset (the full benchmark set of
 ``benchmarks/synthetic/make_benchmark_set.py`` works too), MediaPipe Holistic observes each
@@ -29,7 +29,11 @@ intrinsics (how much the field-of-view prior costs) and, with several views, the
 (the body's own error).
 
 Every view count is fitted on the same detections, mirror-averaged as by ``holocap capture``
-unless ``--single-reading``.
+unless ``--single-reading``. ``--glitches SHARE`` first corrupts that share of the view-frames with
+confident wrong readings (``benchmarks/glitches.py``: legs exchanged, an arm swung, the skeleton
+shifted) and adds ``pa_mpjpe_glitched``, the PA-MPJPE of the frames glitched in any fitted view;
+the ablation "no consistency check" shows what the capture's temporal consistency check
+(``holocap.observe.consistency``) does against them.
 """
 
 from __future__ import annotations
@@ -49,6 +53,7 @@ REPO = Path(__file__).resolve().parents[1]
 os.environ.setdefault("HOLOCAP_CACHE_DIR", str(REPO / ".cache"))
 
 from detector_options import add_reading_options  # noqa: E402
+from glitches import inject_glitches  # noqa: E402
 from holocap.camera import load_cameras_json, umeyama  # noqa: E402
 from holocap.fit.capture import CaptureOptions, body_height, default_priors, fit_observations  # noqa: E402
 from holocap.fit.solver import FitWeights  # noqa: E402
@@ -158,6 +163,7 @@ def variants(observations, cameras, chosen: list[int], iterations: int, priors: 
     yield "uniform sigma", replace(observations, sigma=uniform.astype(observations.sigma.dtype)), full, priors
     yield "no pose prior", observations, full, {k: v for k, v in priors.items() if k != "pose"}
     yield "no temporal term", observations, replace(full, weights=replace(full.weights, temporal=0.0)), priors
+    yield "no consistency check", observations, replace(full, consistency_check=False), priors
     if len(chosen) == 1:  # the term is used with one view only
         without = replace(full, weights=replace(full.weights, detector_pose=0.0))
         yield "no detector 3D term", observations, without, priors
@@ -174,6 +180,8 @@ def main() -> None:
     parser.add_argument("--variants", type=str, default=None,
                         help="comma-separated variant names to run (default: full, and the ablations with --ablations)")
     parser.add_argument("--temporal", type=float, default=None, help="FitWeights.temporal (default: the shipped one)")
+    parser.add_argument("--glitches", type=float, default=0.0,
+                        help="share of view-frames to corrupt with confident wrong readings (benchmarks/glitches.py)")
     add_reading_options(parser)
     arguments = parser.parse_args()
     detector = MediaPipeHolistic(mirror_average=arguments.mirror_average)
@@ -195,6 +203,9 @@ def main() -> None:
             true_vertices = np.stack([np.load(frame)["vertices"] for frame in frames]).astype(np.float64)
             true_height = body_height(model, HumanParams.load(scene / "params.npz").body_shape)
             observations, _ = observe(view_folders(scene, names, Path(scratch)), detector, progress=False)
+            glitched = np.zeros(observations.visible.shape[:2], dtype=bool)
+            if arguments.glitches > 0:
+                observations, glitched = inject_glitches(observations, arguments.glitches, seed=int(scene.name[-5:]))
             counts = range(len(names), 0, -1) if arguments.views is None else map(int, arguments.views.split(","))
             for count in counts:
                 chosen = list(range(count))
@@ -223,6 +234,10 @@ def main() -> None:
                     result = errors(estimate, truth[:n], world, in_camera(estimate, capture.cameras, reference),
                                     in_camera(truth[:n], cameras, reference))
                     result.update(vertex_errors(output.vertices.double().numpy(), true_vertices[:n], parts))
+                    frames_glitched = glitched[:n, chosen].any(axis=1)
+                    if frames_glitched.any():
+                        result["pa_mpjpe_glitched"] = procrustes_error(estimate[frames_glitched],
+                                                                       truth[:n][frames_glitched])
                     if len(capture.cameras) >= 2:
                         result["rig_rotation_max_deg"] = rig_rotation_error(capture.cameras, cameras, reference)
                     result["height_error_percent"] = (capture.summary["height_m"] / true_height - 1) * 100
@@ -235,7 +250,7 @@ def main() -> None:
                           + ", ".join(f"{k} {v:.1f}" for k, v in result.items() if isinstance(v, float)), flush=True)
     if arguments.json is not None:
         arguments.json.write_text(json.dumps([row for rows in table.values() for row in rows], indent=1))
-    keys = ["mpjpe_camera_aligned", "pa_mpjpe", "pelvis_aligned_mpjpe", "acceleration_error", "pa_mpvpe_full", "pa_mpvpe_body",
+    keys = ["mpjpe_camera_aligned", "pa_mpjpe", "pa_mpjpe_glitched", "pelvis_aligned_mpjpe", "acceleration_error", "pa_mpvpe_full", "pa_mpvpe_body",
             "pa_mpvpe_hands", "pa_mpvpe_face", "rig_rotation_max_deg", "focal_error_max_percent", "height_error_percent"]
     print("| views | variant | " + " | ".join(keys) + " | sequences |")
     print("|---:|---|" + "---:|" * (len(keys) + 1))

@@ -255,3 +255,34 @@ def test_the_detector_3d_pose_holds_the_articulation_of_a_single_view_only(model
     multi = fit_observations(model, observations, sizes, landmark_sets=sets,
                              options=CaptureOptions(iterations=15, estimate_time_offsets=False))
     assert all("detector_pose" not in stage["terms"] for stage in multi.summary["stages"])
+
+
+def test_a_confident_wrong_frame_is_filled_from_its_neighbours(model, generator):
+    # One view, 8 frames; in frame 4 the detections of the whole skeleton jump 80 px to the side
+    # with their usual σ (1 px). The consistency check flags the frame and leaves it out, so its
+    # body stays on its neighbours' track (scratch: 5 mm off it); without the check the fit follows
+    # the jump (25 mm).
+    observations, cameras, truth, sets = synthetic_capture_problem(model, generator, frames=8)
+    single = observations.select_cameras([0])
+    mean = single.mean.copy()
+    mean[4, 0] += [80.0, 0.0]
+    glitched = replace(single, mean=mean)
+    sizes = cameras.image_size.numpy()[:1]
+
+    def jump_of_frame_4(capture):
+        """How far (m, mean over the joints) frame 4's body lies from the midpoint of frames 3 and 5
+        (scratch: 1.8 mm fitted on the clean detections)."""
+        with torch.no_grad():
+            joints = model(capture.params, landmark_sets=[body_joint_set()], vertices=False).landmarks["body_joints"]
+        return float((joints[4] - 0.5 * (joints[3] + joints[5])).norm(dim=-1).mean())
+
+    options = CaptureOptions(iterations=15, estimate_time_offsets=False)
+    checked = fit_observations(model, glitched, sizes, landmark_sets=sets, options=options)
+    unchecked = fit_observations(model, glitched, sizes, landmark_sets=sets,
+                                 options=replace(options, consistency_check=False))
+    assert checked.summary["uncertain_frames"] == {single.camera_names[0]: [4]}
+    assert checked.summary["outlier_detections"][single.camera_names[0]] >= 100
+    assert unchecked.summary["uncertain_frames"] == {} and unchecked.summary["outlier_detections"] is None
+    assert checked.frame_confidence[4] < 0.5 < checked.frame_confidence[[3, 5]].min()
+    assert jump_of_frame_4(checked) < 0.3 * jump_of_frame_4(unchecked), (jump_of_frame_4(checked),
+                                                                           jump_of_frame_4(unchecked))

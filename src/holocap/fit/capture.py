@@ -35,6 +35,7 @@ from holocap.model.eyes import EyeContact, eye_contact
 from holocap.atomic import write_text_atomic
 from holocap.npzfile import read_npz, write_npz_atomic
 from holocap.observe import Observations
+from holocap.observe.consistency import temporal_consistency
 
 logger = logging.getLogger(__name__)
 
@@ -90,6 +91,9 @@ class CaptureOptions:
         (where they come from the field-of-view prior, without ``intrinsics``). Per-camera focal
         lengths follow each view's detector bias and made captures worse; on rigs of different
         lenses one factor cannot fit and ran away (docs/BENCHMARKS.md, "One field of view").
+    consistency_check: leave out detections that break from their own track over neighbouring
+        frames, and fill the view-frames too uncertain to trust from the frames around them
+        (``holocap.observe.consistency``).
     window, overlap: a sequence longer than ``window`` frames is fitted in windows of that many
         frames sharing ``overlap`` (memory bounded by the window; rig and shape from a first pass
         over frames spread across the whole sequence); None fits every frame at once.
@@ -107,6 +111,7 @@ class CaptureOptions:
     relabel_swaps: bool = True
     self_calibrate: bool = True
     same_lens: bool = False
+    consistency_check: bool = True
     window: int | None = 200
     overlap: int = 20
 
@@ -117,7 +122,8 @@ class Capture:
 
     params: fitted parameters (world: y up, floor at y = 0, metres).
     cameras: the cameras in that world, with their time offsets.
-    frame_confidence: (F,) in [0, 1] — visible fraction of landmarks times fit quality.
+    frame_confidence: (F,) in [0, 1] — visible fraction of landmarks times fit quality times the
+        share of the body's detections consistent with their tracks (``holocap.observe.consistency``).
     reprojection_error_px: (F, C) mean pixel error of the visible landmarks (NaN: none seen).
     timestamps: (F,) seconds on the reference camera's clock.
     summary: timings per stage, residuals, warnings (also written as summary.json).
@@ -235,8 +241,10 @@ def _detector_pose_targets(observations: Observations, landmark_sets: list[Landm
     return indices, torch.stack([v[1] for v in per_view], dim=1), torch.stack([v[2] for v in per_view], dim=1)
 
 
-def _initial_params(model, observations, landmark_sets, reference, options, body_shape, priors) -> HumanParams:
-    """Pose and proportions by IK from the reference view's 3D pose (neutral when there is none).
+def _initial_params(model, observations, landmark_sets, reference, options, body_shape, priors,
+                    trusted: np.ndarray) -> HumanParams:
+    """Pose and proportions by IK from the reference view's 3D pose (neutral when there is none),
+    read on the sorted ``trusted`` frames only and interpolated between them.
 
     Both the detector's world pose and the reference camera use camera-like axes (x right,
     y down, z away), so the start faces the camera: a half turn about x from the model's
@@ -251,7 +259,7 @@ def _initial_params(model, observations, landmark_sets, reference, options, body
     pose_prior = {"pose": priors["pose"]} if "pose" in priors else None
     # IK on every other frame, the rest interpolated: it halves the IK's cost (the demo's initialise
     # stage: 20 → 16 s, docs/BENCHMARKS.md) while the fit stages still refine every frame.
-    keys = np.unique(np.r_[np.arange(0, frames, IK_FRAME_STEP), frames - 1])
+    keys = np.unique(np.r_[trusted[::IK_FRAME_STEP], trusted[-1]])
     fitted = pose_from_3d_points(model, world_set, targets[keys], weights[keys], initial.frames(keys), pose_prior,
                                  options.iterations)
     fitted = _interpolate_frames(fitted, keys, frames)
@@ -354,6 +362,16 @@ def fit_observations(model: HumanModel, observations: Observations, image_sizes:
                    f"{int(swapped[:, camera].sum())} frame(s) (seen from behind?); relabelled")
         warnings.warn(message)
         warnings_list.append(message)
+    uncertain = np.zeros((frames, count), dtype=bool)
+    consistency = None
+    if options.consistency_check:
+        consistency = temporal_consistency(observations, body_set=landmark_sets[0].name)
+        observations, uncertain = consistency.apply(observations), consistency.uncertain
+    for camera in np.flatnonzero(uncertain.any(axis=0)):
+        message = (f"camera '{names[camera]}': {int(uncertain[:, camera].sum())} frame(s) too uncertain to trust "
+                   f"(most of the body breaking from its track): left out, filled from the frames around them")
+        warnings.warn(message)
+        warnings_list.append(message)
 
     time_offsets, offset_check = np.zeros(count), None
     if options.estimate_time_offsets and count > 1:
@@ -372,11 +390,11 @@ def fit_observations(model: HumanModel, observations: Observations, image_sizes:
                         timings, warnings_list, eye_contact(model))
     window = options.window
     if window is None or frames <= window:
-        fitted = span.fit(observations, body_shape, cameras=known_rig, offset_check=offset_check)
+        fitted = span.fit(observations, body_shape, uncertain, cameras=known_rig, offset_check=offset_check)
         params, cameras, windows = fitted.params, fitted.cameras, []
     else:
-        params, cameras, fitted, windows = _fit_in_windows(span, observations, body_shape, window, options.overlap,
-                                                           offset_check, known_rig)
+        params, cameras, fitted, windows = _fit_in_windows(span, observations, uncertain, body_shape, window,
+                                                           options.overlap, offset_check, known_rig)
     if fitted.offsets_accepted:
         observations, time_offsets = offset_check.applied, offset_check.offsets
     cameras = Cameras(names=list(cameras.names), K=cameras.K, dist=cameras.dist, R=cameras.R, t=cameras.t,
@@ -392,6 +410,8 @@ def fit_observations(model: HumanModel, observations: Observations, image_sizes:
     timings["world"] = time.perf_counter() - stage_start
 
     errors, confidence = _quality_in_chunks(span, observations, cameras, params, window or frames)
+    if consistency is not None:
+        confidence = confidence * consistency.reliable_share(observations.set_slice(landmark_sets[0].name))
     params, cameras = apply_alignment(alignment, params, cameras.to(dtype=torch.float64))
     timings["total"] = time.perf_counter() - start_time
     summary = {
@@ -407,6 +427,10 @@ def fit_observations(model: HumanModel, observations: Observations, image_sizes:
         "unreliable_frames": [int(f) for f in np.flatnonzero(confidence < 0.5)],
         "relabelled_frames": {names[c]: [int(f) for f in np.flatnonzero(swapped[:, c])] for c in range(count)
                               if swapped[:, c].any()},
+        "uncertain_frames": {names[c]: [int(f) for f in np.flatnonzero(uncertain[:, c])] for c in range(count)
+                             if uncertain[:, c].any()},
+        "outlier_detections": ({name: int(consistency.outliers[:, c].sum()) for c, name in enumerate(names)}
+                               if consistency is not None else None),
         "warnings": warnings_list,
     }
     if fitted.calibration is not None:
@@ -483,9 +507,14 @@ class _SpanProblem:
     warnings: list[str]
     eyes: EyeContact
 
-    def fit(self, observations: Observations, body_shape: torch.Tensor, cameras: Cameras | None = None,
-            fixed_shape: bool = False, frame_gap: float = 1.0, offset_check: _OffsetCheck | None = None) -> _SpanFit:
+    def fit(self, observations: Observations, body_shape: torch.Tensor, uncertain: np.ndarray,
+            cameras: Cameras | None = None, fixed_shape: bool = False, frame_gap: float = 1.0,
+            offset_check: _OffsetCheck | None = None) -> _SpanFit:
         """Initialise and fit one span of frames.
+
+        ``uncertain`` (F, C) marks the view-frames too uncertain to trust
+        (``holocap.observe.consistency``; the observations no longer see them): the reference view's
+        give no IK or PnP start (which is interpolated there from the trusted frames around them).
 
         Without ``cameras``, the rig is initialised (PnP, rotation averaging) and self-calibrated,
         then kept (or, without self-calibration, refined with the body in stage 3). ``cameras`` (a
@@ -501,8 +530,11 @@ class _SpanProblem:
         names = observations.camera_names
         self._tell("initialise")
         stage_start = time.perf_counter()
+        trusted = np.flatnonzero(~uncertain[:, reference])
+        if len(trusted) == 0:  # nothing better to fill from: read every frame
+            trusted = np.arange(frames)
         initial = _initial_params(self.model, observations, self.landmark_sets, reference, options, body_shape,
-                                  self.priors)
+                                  self.priors, trusted)
         if fixed_shape:
             initial = initial.replace(body_shape=body_shape)
         body_frame = initial.replace(global_orient=torch.zeros_like(initial.global_orient),
@@ -533,6 +565,8 @@ class _SpanProblem:
         global_orient, transl = placement_from_view_poses(views[reference], cameras.R[reference].double().numpy(),
                                                           cameras.t[reference].double().numpy())
         initial = initial.replace(global_orient=global_orient, transl=transl)
+        if len(trusted) < frames:
+            initial = _interpolate_frames(initial.frames(trusted), trusted, frames)
         self._time("initialise", stage_start)
         offsets_accepted, pnp_trial = False, None
         if offset_check is not None:
@@ -666,8 +700,8 @@ def window_spans(frames: int, window: int, overlap: int) -> list[tuple[int, int]
         start = stop - overlap
 
 
-def _fit_in_windows(span: _SpanProblem, observations: Observations, body_shape: torch.Tensor, window: int,
-                    overlap: int, offset_check: _OffsetCheck | None, known_rig: Cameras | None
+def _fit_in_windows(span: _SpanProblem, observations: Observations, uncertain: np.ndarray, body_shape: torch.Tensor,
+                    window: int, overlap: int, offset_check: _OffsetCheck | None, known_rig: Cameras | None
                     ) -> tuple[HumanParams, Cameras, _SpanFit, list[dict]]:
     """A long capture with memory bounded by the window.
 
@@ -678,15 +712,16 @@ def _fit_in_windows(span: _SpanProblem, observations: Observations, body_shape: 
     """
     frames = observations.shape[0]
     spread = np.unique(np.linspace(0, frames - 1, window).round().astype(int))
-    calibration = span.fit(observations.select_frames(spread), body_shape, cameras=known_rig,
+    calibration = span.fit(observations.select_frames(spread), body_shape, uncertain[spread], cameras=known_rig,
                            frame_gap=(frames - 1) / (len(spread) - 1),
                            offset_check=None if offset_check is None else offset_check.select_frames(spread))
     if calibration.offsets_accepted:
         observations = offset_check.applied
     pieces, summaries = [], []
     for start, stop in window_spans(frames, window, overlap):
-        fitted = span.fit(observations.select_frames(np.arange(start, stop)), calibration.params.body_shape,
-                          cameras=calibration.cameras, fixed_shape=True)
+        frames_in_window = np.arange(start, stop)
+        fitted = span.fit(observations.select_frames(frames_in_window), calibration.params.body_shape,
+                          uncertain[frames_in_window], cameras=calibration.cameras, fixed_shape=True)
         pieces.append((start, stop, fitted.params))
         summaries.append({"frames": [start, stop],
                           "energy": fitted.reports[-1].energy_after if fitted.reports else None})
