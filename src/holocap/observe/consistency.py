@@ -32,7 +32,6 @@ model's business: the detector's own confidence already raises σ there.
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -125,11 +124,20 @@ def _distance_to_running_median(mean: np.ndarray, visible: np.ndarray,
     values = np.where(visible[..., None], mean, np.nan)
     padded = np.pad(values, ((half, half), (0, 0), (0, 0), (0, 0)), constant_values=np.nan)
     windows = sliding_window_view(padded, window, axis=0)  # (F, C, L, 2, window)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN windows
-        median = np.nanmedian(windows, axis=-1)
-        spread = np.nanmedian(np.linalg.norm(windows - median[..., None], axis=-2), axis=-1) / np.sqrt(2 * np.log(2))
     readings = sliding_window_view(np.pad(visible, ((half, half), (0, 0), (0, 0))), window, axis=0).sum(-1)
+    median = _median_of_readings(windows, readings[..., None])
+    spread = _median_of_readings(np.linalg.norm(windows - median[..., None], axis=-2), readings) / np.sqrt(2 * np.log(2))
     distance = np.linalg.norm(np.nan_to_num(mean - median), axis=-1)
     judged = visible & (readings >= 3)
     return distance, np.nan_to_num(spread), judged
+
+
+def _median_of_readings(values: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """Median over the last axis of ``values`` whose missing entries are NaN, ``counts`` (...) of them
+    present. Why not ``np.nanmedian``: over millions of 5-sample windows it took 1.1 s on the Pose2Sim
+    demo's detections; sorting puts the NaNs last, so the median is read off the sorted front."""
+    ordered = np.sort(values, axis=-1)
+    counts = np.maximum(counts, 1)[..., None]
+    low = np.take_along_axis(ordered, (counts - 1) // 2, axis=-1)[..., 0]
+    high = np.take_along_axis(ordered, counts // 2, axis=-1)[..., 0]
+    return 0.5 * (low + high)
