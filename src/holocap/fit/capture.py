@@ -365,8 +365,11 @@ def fit_observations(model: HumanModel, observations: Observations, image_sizes:
     uncertain = np.zeros((frames, count), dtype=bool)
     consistency = None
     if options.consistency_check:
+        _tell(progress, "consistency check")
+        stage_start = time.perf_counter()
         consistency = temporal_consistency(observations, body_set=landmark_sets[0].name)
         observations, uncertain = consistency.apply(observations), consistency.uncertain
+        timings["consistency check"] = time.perf_counter() - stage_start
     for camera in np.flatnonzero(uncertain.any(axis=0)):
         message = (f"camera '{names[camera]}': {int(uncertain[:, camera].sum())} frame(s) too uncertain to trust "
                    f"(most of the body breaking from its track): left out, filled from the frames around them")
@@ -530,6 +533,7 @@ class _SpanProblem:
         names = observations.camera_names
         self._tell("initialise")
         stage_start = time.perf_counter()
+        # The reference view's flags only: time offsets, relative to it, never shift its frames.
         trusted = np.flatnonzero(~uncertain[:, reference])
         if len(trusted) == 0:  # nothing better to fill from: read every frame
             trusted = np.arange(frames)
