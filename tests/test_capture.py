@@ -281,6 +281,9 @@ def test_a_confident_wrong_frame_is_filled_from_its_neighbours(model, generator)
     unchecked = fit_observations(model, glitched, sizes, landmark_sets=sets,
                                  options=replace(options, consistency_check=False))
     assert checked.summary["uncertain_frames"] == {single.camera_names[0]: [4]}
+    assert [w for w in checked.summary["warnings"] if "too uncertain" in w] == [
+        f"camera '{single.camera_names[0]}': 1 frame(s) too uncertain to trust (most of the body breaking from its "
+        "track): left out, filled from the frames around them"]
     assert checked.summary["outlier_detections"][single.camera_names[0]] >= 100
     assert unchecked.summary["uncertain_frames"] == {} and unchecked.summary["outlier_detections"] is None
     assert checked.frame_confidence[4] < 0.5 < checked.frame_confidence[[3, 5]].min()

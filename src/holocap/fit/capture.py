@@ -357,11 +357,8 @@ def fit_observations(model: HumanModel, observations: Observations, image_sizes:
         stage_start = time.perf_counter()
         observations, swapped = relabel_swapped_readings(observations, landmark_sets, K.numpy(), reference)
         timings["left/right relabelling"] = time.perf_counter() - stage_start
-    for camera in np.flatnonzero(swapped.any(axis=0)):
-        message = (f"camera '{names[camera]}': the detector swapped the subject's left and right in "
-                   f"{int(swapped[:, camera].sum())} frame(s) (seen from behind?); relabelled")
-        warnings.warn(message)
-        warnings_list.append(message)
+    _warn_per_view(swapped, names, "camera '{name}': the detector swapped the subject's left and right in "
+                   "{count} frame(s) (seen from behind?); relabelled", warnings_list)
     uncertain = np.zeros((frames, count), dtype=bool)
     consistency = None
     if options.consistency_check:
@@ -370,11 +367,8 @@ def fit_observations(model: HumanModel, observations: Observations, image_sizes:
         consistency = temporal_consistency(observations, body_set=landmark_sets[0].name)
         observations, uncertain = consistency.apply(observations), consistency.uncertain
         timings["consistency check"] = time.perf_counter() - stage_start
-    for camera in np.flatnonzero(uncertain.any(axis=0)):
-        message = (f"camera '{names[camera]}': {int(uncertain[:, camera].sum())} frame(s) too uncertain to trust "
-                   f"(most of the body breaking from its track): left out, filled from the frames around them")
-        warnings.warn(message)
-        warnings_list.append(message)
+    _warn_per_view(uncertain, names, "camera '{name}': {count} frame(s) too uncertain to trust (most of the "
+                   "body breaking from its track): left out, filled from the frames around them", warnings_list)
 
     time_offsets, offset_check = np.zeros(count), None
     if options.estimate_time_offsets and count > 1:
@@ -881,6 +875,15 @@ def _tell(progress, stage: str) -> None:
     logger.info("capture: %s", stage)
     if progress is not None:
         progress(stage)
+
+
+def _warn_per_view(flags: np.ndarray, names: list[str], message: str, warnings_list: list[str]) -> None:
+    """One warning for each view with flagged frames in (F, C) ``flags``: ``message`` with the
+    view's ``{name}`` and its ``{count}`` of frames."""
+    for camera in np.flatnonzero(flags.any(axis=0)):
+        text = message.format(name=names[camera], count=int(flags[:, camera].sum()))
+        warnings.warn(text)
+        warnings_list.append(text)
 
 
 def _without(stage: Stage, variable: str) -> Stage:
