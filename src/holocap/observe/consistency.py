@@ -43,7 +43,7 @@ from holocap.observe.observations import Observations
 # is outvoted; a smooth trajectory is its own median (exactly where it is monotone per coordinate).
 WINDOW = 5
 # Outlier threshold k, in units of the scale s.
-THRESHOLD_SIGMA = 4.0
+THRESHOLD = 4.0
 # A view-frame is uncertain where more than this share of its visible body landmarks are outliers.
 MAX_OUTLIER_SHARE = 0.5
 # Frames handled at once (memory bounded for long videos).
@@ -78,7 +78,7 @@ class TemporalConsistency:
 
 
 def temporal_consistency(observations: Observations, body_set: str | None = None, window: int = WINDOW,
-                         threshold: float = THRESHOLD_SIGMA) -> TemporalConsistency:
+                         threshold: float = THRESHOLD) -> TemporalConsistency:
     """Outliers against each landmark's running median, and the uncertain view-frames.
 
     Args:
@@ -86,7 +86,7 @@ def temporal_consistency(observations: Observations, body_set: str | None = None
         body_set: the landmark set whose share decides whether a view-frame is uncertain
             (default: the first set).
         window: odd number of frames of the running median.
-        threshold: outlier distance from the median, in σ.
+        threshold: outlier distance from the median, in units of the scale max(σ, the window's spread).
     """
     if window < 3 or window % 2 == 0:
         raise ValueError(f"the running median's window must be odd and at least 3 frames, got {window}")
