@@ -34,7 +34,7 @@ def with_mean(observations: Observations, mean: np.ndarray) -> Observations:
 
 
 @pytest.mark.parametrize("speed_px", [0.0, 4.0, 25.0])
-def test_smooth_tracks_keep_their_weight_at_any_speed_and_at_the_ends(speed_px):
+def test_smooth_tracks_are_not_flagged_at_any_speed_nor_at_the_ends(speed_px):
     consistency = temporal_consistency(moving_person(speed_px=speed_px))
     # 4 σ of a 2D Gaussian is exceeded with probability exp(-8) ≈ 3e-4; motion must not add to it.
     assert consistency.outliers.mean() < 0.005

@@ -332,9 +332,7 @@ def fit_observations(model: HumanModel, observations: Observations, image_sizes:
         raise CaptureError("no person was seen in any view")
     kept = np.flatnonzero(seen_per_camera >= MIN_LANDMARKS_PER_CAMERA)
     for camera in np.flatnonzero(seen_per_camera < MIN_LANDMARKS_PER_CAMERA):
-        message = f"camera '{observations.camera_names[camera]}' never sees the person: dropped"
-        warnings.warn(message)
-        warnings_list.append(message)
+        _warn(f"camera '{observations.camera_names[camera]}' never sees the person: dropped", warnings_list)
     if len(kept) < len(observations.camera_names):
         observations = observations.select_cameras(kept)
     image_sizes = np.asarray(image_sizes)[kept]
@@ -529,7 +527,7 @@ class _SpanProblem:
         stage_start = time.perf_counter()
         # The reference view's flags only: time offsets, relative to it, never shift its frames.
         trusted = np.flatnonzero(~uncertain[:, reference])
-        if len(trusted) == 0:  # nothing better to fill from: read every frame
+        if len(trusted) == 0:  # the view then sees nothing, and placing the body below says so
             trusted = np.arange(frames)
         initial = _initial_params(self.model, observations, self.landmark_sets, reference, options, body_shape,
                                   self.priors, trusted)
@@ -680,8 +678,7 @@ class _SpanProblem:
         self.timings[stage] = self.timings.get(stage, 0.0) + time.perf_counter() - since
 
     def _warn(self, message: str) -> None:
-        warnings.warn(message)
-        self.warnings.append(message)
+        _warn(message, self.warnings)
 
 
 def window_spans(frames: int, window: int, overlap: int) -> list[tuple[int, int]]:
@@ -881,9 +878,13 @@ def _warn_per_view(flags: np.ndarray, names: list[str], message: str, warnings_l
     """One warning for each view with flagged frames in (F, C) ``flags``: ``message`` with the
     view's ``{name}`` and its ``{count}`` of frames."""
     for camera in np.flatnonzero(flags.any(axis=0)):
-        text = message.format(name=names[camera], count=int(flags[:, camera].sum()))
-        warnings.warn(text)
-        warnings_list.append(text)
+        _warn(message.format(name=names[camera], count=int(flags[:, camera].sum())), warnings_list)
+
+
+def _warn(message: str, warnings_list: list[str]) -> None:
+    """Warn, and keep the message for ``summary.json``."""
+    warnings.warn(message)
+    warnings_list.append(message)
 
 
 def _without(stage: Stage, variable: str) -> Stage:

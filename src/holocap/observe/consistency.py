@@ -134,8 +134,9 @@ def _distance_to_running_median(mean: np.ndarray, visible: np.ndarray,
 
 def _median_of_readings(values: np.ndarray, counts: np.ndarray) -> np.ndarray:
     """Median over the last axis of ``values`` whose missing entries are NaN, ``counts`` (...) of them
-    present. Why not ``np.nanmedian``: over millions of 5-sample windows it took 1.1 s on the Pose2Sim
-    demo's detections; sorting puts the NaNs last, so the median is read off the sorted front."""
+    present. Why not ``np.nanmedian``: over the Pose2Sim demo's windows it took 0.99 s against 0.13 s
+    (a scratch timing, docs/BENCHMARKS.md); sorting puts the NaNs last, so the median is read off the
+    sorted front."""
     ordered = np.sort(values, axis=-1)
     counts = np.maximum(counts, 1)[..., None]
     low = np.take_along_axis(ordered, (counts - 1) // 2, axis=-1)[..., 0]
