@@ -9,8 +9,9 @@ import pytest
 import torch
 
 from conftest import shared_path
-from holocap.model.motion import (CMU_TO_MAKEHUMAN, MotionFileError, load_pose_library, minimal_rotation,
-                                  read_bvh, retarget_bvh, split_by_trial, trial_id)
+from holocap.model.motion import (CMU_TO_MAKEHUMAN, MotionFileError, deepmimic_motion_dir, load_pose_library,
+                                  minimal_rotation, read_bvh, read_deepmimic, read_motion, retarget_bvh,
+                                  split_by_trial, trial_id)
 
 SAMPLES = ("data", "cmu_bvh_samples")
 # A walk, arms held out sideways, and a deep forward bend: together they turn every limb bone.
@@ -216,3 +217,70 @@ def test_retargeting_onto_a_taller_body_scales_the_root(model):
     assert model_and_source_directions(model, motion, tall_params).max() < 2.0
     # Longer legs: the root travels proportionally higher and further.
     assert (tall_params.transl[:, 1] > neutral_params.transl[:, 1] + 0.03).all()
+
+
+# ------------------------------------------------------------------------- DeepMimic clips
+def deepmimic_clip(name: str):
+    return deepmimic_motion_dir() / f"humanoid3d_{name}.txt"
+
+
+def test_deepmimic_walk_retargets_to_an_upright_body_walking_where_it_faces(model):
+    motion = read_motion(deepmimic_clip("walk"))
+    assert motion.num_frames == 39 and motion.frame_time == pytest.approx(1 / 30, rel=1e-3)
+    assert motion.continuous_windows() == [(0, 39)]  # one continuous take, no cut
+    params = retarget_bvh(model, motion)
+    model.validate(params)
+    # The directions of every mapped limb follow the clip's, as for CMU files.
+    assert model_and_source_directions(model, motion, params).max() < 2.0
+    joints = model(params, vertices=False).joints.double().numpy()
+    labels = model.bone_labels
+    head, neck, root = (joints[:, labels.index(b)] for b in ("head", "neck01", "root"))
+    feet = joints[:, [labels.index("foot.L"), labels.index("foot.R")]]
+    assert (head[:, 1] - feet[..., 1].max(axis=1) > 1.2).all()
+    assert angles_degrees(neck - root, np.array([0.0, 1.0, 0.0])).max() < 25.0
+    # Walking forwards: the body covers more than a metre along the way it faces (left × up), and
+    # its left leg is on its left, so the humanoid's axes (facing +x, right +z) were turned right.
+    left = joints[:, labels.index("upperleg01.L")] - joints[:, labels.index("upperleg01.R")]
+    facing = np.cross(left, [0.0, 1.0, 0.0])
+    facing /= np.linalg.norm(facing, axis=-1, keepdims=True)
+    walked = params.transl[-1].double().numpy() - params.transl[0].double().numpy()
+    assert float(facing.mean(axis=0) @ walked) > 1.0
+    # The feet take turns in front: each is ahead of the other for part of the stride.
+    ahead = np.einsum("fd,fd->f", feet[:, 0] - feet[:, 1], facing)
+    assert ahead.max() > 0.2 and ahead.min() < -0.2
+    # Knees bend forwards, never backwards (the revolute angle's sign).
+    for side in ("L", "R"):
+        hip, knee, ankle = (joints[:, labels.index(f"{bone}.{side}")] for bone in ("upperleg01", "lowerleg01", "foot"))
+        assert (np.einsum("fd,fd->f", knee - (hip + ankle) / 2, facing) > -0.01).all()
+
+
+@pytest.mark.parametrize("clip", ["run", "jump", "kick", "punch", "dance_a", "dance_b", "spin", "spinkick"])
+def test_every_upright_deepmimic_clip_reads_as_one_continuous_take(clip):
+    motion = read_deepmimic(deepmimic_clip(clip))
+    _, positions = motion.forward_kinematics()
+    assert motion.continuous_windows() == [(0, motion.num_frames)]
+    assert 1 / motion.frame_time in (pytest.approx(24, abs=0.1), pytest.approx(30, abs=0.1), pytest.approx(60, abs=0.1))
+    head_height = positions[:, motion.index("Head_end"), 1] - positions[:, motion.index("LeftFoot"), 1]
+    assert np.median(head_height) > 1.2  # metres, on its feet
+
+
+@pytest.mark.parametrize("text, problem", [
+    ("not json", "cannot read the clip"),
+    ('{"Loop": "wrap"}', "not a DeepMimic clip"),
+    ('{"Frames": [[0.03, 1, 2]]}', "expected frames of 44 values"),
+    ('{"Frames": [' + ", ".join(["[%g%s]" % (d, ", 0" * 43) for d in (0.03, 0.06, 0.03, 0.06, 0.0)]) + "]}",
+     "frame durations are not one positive rate"),
+])
+def test_malformed_deepmimic_clips_raise_naming_the_file(tmp_path, text, problem):
+    path = tmp_path / "clip.txt"
+    path.write_text(text)
+    with pytest.raises(MotionFileError, match=problem) as error:
+        read_motion(path)
+    assert str(path) in str(error.value)
+
+
+def test_unknown_motion_formats_are_refused(tmp_path):
+    path = tmp_path / "clip.fbx"
+    path.write_text("")
+    with pytest.raises(MotionFileError, match="unknown motion format"):
+        read_motion(path)

@@ -302,3 +302,23 @@ def test_ray_spreads_scenes_over_a_local_instance(model, tmp_path):
                         np.testing.assert_allclose(a[key], b[key], rtol=1e-5, atol=1e-6, err_msg=f"{name}:{key}")
                     else:
                         np.testing.assert_array_equal(a[key], b[key], err_msg=f"{name}:{key}")
+
+
+def test_the_frame_rate_is_the_rate_the_motion_plays_at(model, regions):
+    # A CMU sample's short window slowed down by slerp to fill 20 frames plays at the source's
+    # rate / rate frames per second, rate being the source frames per rendered frame (< 1).
+    from holocap.model.motion import deepmimic_motion_dir, read_bvh
+
+    slowed = sample_scene(model, regions, 3, tiny_config(num_frames=20))
+    rate = slowed.info["rate"]
+    source = read_bvh(shared_path("data", "cmu_bvh_samples", slowed.info["motion_file"]))
+    assert rate < 1.0 and slowed.fps == pytest.approx(1.0 / (rate * source.frame_time), rel=1e-3)
+    assert slowed.fps > 1.0 / source.frame_time
+    # A DeepMimic walk (30 fps, 39 frames) is long enough to be played as it is.
+
+    walk = str(deepmimic_motion_dir() / "humanoid3d_walk.txt")
+    played = sample_scene(model, regions, 3, tiny_config(num_frames=20, motion_files=[walk]))
+    assert played.info["rate"] == 1.0 and played.fps == pytest.approx(30.0, rel=1e-3)
+    assert played.info["motion_file"] == "humanoid3d_walk.txt"
+    # The person walks: over 20 frames (2/3 s) the body moves more than 0.5 m.
+    assert np.linalg.norm(played.params.transl[-1] - played.params.transl[0]) > 0.5

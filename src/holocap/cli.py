@@ -135,8 +135,8 @@ def synth(
     samples: int = typer.Option(16, "--samples", help="Cycles samples per pixel (denoised)."),
     seed: int = typer.Option(0, "--seed", help="Dataset seed; scene i uses a seed derived from it."),
     aspect: str = typer.Option("random", "--aspect", help="random, square, landscape or portrait."),
-    motion: list[Path] = typer.Option(None, "--motion", help="BVH file(s) to draw body motion from "
-                                      "(default: ../shared/data/cmu_bvh_samples)."),
+    motion: list[Path] = typer.Option(None, "--motion", help="BVH file(s) or DeepMimic .txt clip(s) to "
+                                      "draw body motion from (default: ../shared/data/cmu_bvh_samples)."),
     jitter: bool = typer.Option(False, "--jitter", help="Hand-held-like camera shake over the frames."),
     closeups: float = typer.Option(0.0, "--closeups", help="Probability that a camera frames the head."),
     ray: str = typer.Option(None, "--ray", help="Ray cluster address ('local' starts one) to spread scenes."),

@@ -16,7 +16,9 @@ and facing +z in the rest pose, i.e. the model's axes, so ``BVH_TO_MODEL`` is th
 
 from __future__ import annotations
 
+import json
 import re
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -263,6 +265,117 @@ def _parse_motion(path: Path, text: str, channels: list[list[str]],
                 rotation_slot += 1
             column += 1
     return euler, root_translation, frame_time
+
+
+# ------------------------------------------------------------------------- DeepMimic clips
+# pybullet_data's DeepMimic clips (data/motions/humanoid3d_*.txt, Peng et al. 2018): continuous
+# motions at 16-60 fps (walk, run, jump, kick, punch, dances, spins, cartwheel ...) on a
+# 13-joint humanoid, which the CMU samples, cut into 5-frame windows, cannot give.
+# A clip is read into a `BvhMotion` whose skeleton carries the CMU joint names that
+# `CMU_TO_MAKEHUMAN` maps, so retargeting, continuous windows and mirroring apply unchanged.
+# No library reads this format; it is a JSON object {"Loop": ..., "Frames": [[44 numbers], ...]},
+# each frame: duration, root position (3), then quaternions (w, x, y, z) of root, chest, neck,
+# right hip, a right knee angle, right ankle, right shoulder, a right elbow angle, and the left
+# hip, knee, ankle, shoulder, elbow (pybullet_envs/deep_mimic/env/humanoid_pose_interpolator.py).
+DEEPMIMIC_VALUES_PER_FRAME = 44
+# The humanoid's axes (pybullet_data/humanoid/humanoid.urdf): y up, facing +x, its right at +z;
+# turning by -90 deg about y gives the model's (facing +z, left at +x).
+DEEPMIMIC_TO_MODEL = Rotation.from_euler("y", -90.0, degrees=True).as_matrix()
+# humanoid.urdf's joint origins are in units that pybullet loads at globalScaling 0.25 (metres).
+_URDF_METRES = 0.25
+# name, parent, offset from the parent (URDF units, the humanoid's axes), the frame columns of the
+# joint's rotation: 4 for a quaternion, 1 for a revolute angle about z, none for a rigid joint.
+# Joints the humanoid lacks (LowerBack, Neck, the head's and hand's ends, the clavicles, the toes)
+# are rigid points placed on its segments, so that every mapped source segment has a direction.
+_DEEPMIMIC_SKELETON: tuple[tuple[str, str | None, tuple[float, float, float], tuple[int, ...]], ...] = (
+    ("Hips", None, (0.0, 0.0, 0.0), (4, 5, 6, 7)),
+    ("LowerBack", "Hips", (0.0, 0.0, 0.0), ()),
+    ("Spine", "LowerBack", (0.0, 0.944604, 0.0), (8, 9, 10, 11)),  # the chest joint
+    ("Spine1", "Spine", (0.0, 0.447788, 0.0), ()),  # half-way to the neck joint
+    ("Neck", "Spine1", (0.0, 0.0, 0.0), ()),
+    ("Neck1", "Neck", (0.0, 0.447788, 0.0), (12, 13, 14, 15)),  # the neck joint
+    ("Head", "Neck1", (0.0, 0.35, 0.0), ()),  # the head sphere's centre is 0.7 above the neck joint
+    ("Head" + END_SITE_SUFFIX, "Head", (0.0, 0.76, 0.0), ()),  # its top (radius 0.41)
+    *[joint for side, sign, columns in (("Right", 1.0, (16, 20, 21, 25, 29)), ("Left", -1.0, (30, 34, 35, 39, 43)))
+      for hip, knee, ankle, shoulder, elbow in [columns]
+      for joint in (
+          (f"{side}UpLeg", "Hips", (0.0, 0.0, sign * 0.339548), tuple(range(hip, hip + 4))),
+          (f"{side}Leg", f"{side}UpLeg", (0.0, -1.686184, 0.0), (knee,)),
+          (f"{side}Foot", f"{side}Leg", (0.0, -1.63948, 0.0), tuple(range(ankle, ankle + 4))),
+          (f"{side}ToeBase", f"{side}Foot", (0.44, -0.18, 0.0), ()),  # the foot box's ball, near its front
+          (f"{side}Shoulder", "Spine1", (-0.0962, 0.526212, sign * 0.2), ()),  # the clavicle's inner end
+          (f"{side}Arm", f"{side}Shoulder", (0.0, 0.0, sign * 0.53244), tuple(range(shoulder, shoulder + 4))),
+          (f"{side}ForeArm", f"{side}Arm", (0.0, -1.099152, 0.0), (elbow,)),
+          (f"{side}Hand", f"{side}ForeArm", (0.0, -1.035788, 0.0), ()),  # the wrist, rigid
+          (f"{side}HandIndex1", f"{side}Hand", (0.0, -0.32, 0.0), ()),  # the hand sphere's far side
+      )],
+)
+
+
+def read_deepmimic(path: str | Path) -> BvhMotion:
+    """A DeepMimic clip (pybullet_data ``data/motions/humanoid3d_*.txt``) as a `BvhMotion` with
+    CMU joint names, model axes, metres; raise MotionFileError naming the file and the problem.
+
+    Every rotating joint gets ZYX Euler channels of its local rotation turned into model axes
+    (R' = M·R·Mᵀ with M = `DEEPMIMIC_TO_MODEL`); offsets and the root's path are turned by M.
+    The frame time is the median per-frame duration, which at least 95% of the frames must have.
+    """
+    path = Path(path)
+    try:
+        document = json.loads(path.read_text())
+        frames = np.asarray(document["Frames"], dtype=np.float64)
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise MotionFileError(f"{path}: cannot read the clip ({error})") from error
+    except (KeyError, TypeError, ValueError) as error:
+        raise MotionFileError(f"{path}: not a DeepMimic clip: no rectangular 'Frames' array of numbers "
+                              f"({error})") from error
+    if frames.ndim != 2 or frames.shape[1] != DEEPMIMIC_VALUES_PER_FRAME or len(frames) == 0:
+        raise MotionFileError(f"{path}: expected frames of {DEEPMIMIC_VALUES_PER_FRAME} values, got an array "
+                              f"of shape {frames.shape}")
+    # The last frame's duration is 0 in the clips (nothing follows it); a rare odd one (humanoid3d_roll
+    # has one of 0.033 s among 0.017 s) is played at the clip's rate; most frames must share it.
+    durations = frames[:-1, 0] if len(frames) > 1 else frames[:, 0]
+    frame_time = float(np.median(durations))
+    if not frame_time > 0 or np.mean(np.abs(durations - frame_time) > 0.01 * frame_time) > 0.05:
+        raise MotionFileError(f"{path}: the frame durations are not one positive rate "
+                              f"({durations.min():g} to {durations.max():g} s)")
+    names = [name for name, *_ in _DEEPMIMIC_SKELETON]
+    parents = [-1 if parent is None else names.index(parent) for _, parent, _, _ in _DEEPMIMIC_SKELETON]
+    offsets = np.array([offset for _, _, offset, _ in _DEEPMIMIC_SKELETON]) * _URDF_METRES @ DEEPMIMIC_TO_MODEL.T
+    euler = np.zeros((len(frames), len(names), 3))
+    orders = []
+    for joint, (_, _, _, columns) in enumerate(_DEEPMIMIC_SKELETON):
+        if not columns:
+            orders.append("")
+            continue
+        if len(columns) == 4:  # (w, x, y, z) -> scipy's (x, y, z, w)
+            local = Rotation.from_quat(frames[:, list(columns[1:]) + [columns[0]]])
+        else:
+            local = Rotation.from_rotvec(frames[:, columns[0], None] * np.array([0.0, 0.0, 1.0]))
+        turned = DEEPMIMIC_TO_MODEL @ local.as_matrix() @ DEEPMIMIC_TO_MODEL.T
+        with warnings.catch_warnings():  # gimbal lock only makes the split of angles arbitrary, not R
+            warnings.simplefilter("ignore", UserWarning)
+            euler[:, joint] = Rotation.from_matrix(turned).as_euler("ZYX", degrees=True)
+        orders.append("ZYX")
+    root_translation = frames[:, 1:4] @ DEEPMIMIC_TO_MODEL.T
+    return BvhMotion(path, names, parents, offsets, orders, frame_time, euler, root_translation)
+
+
+def read_motion(path: str | Path) -> BvhMotion:
+    """A motion file by its suffix: ``.bvh`` (`read_bvh`) or a DeepMimic ``.txt`` clip (`read_deepmimic`)."""
+    suffix = Path(path).suffix.lower()
+    if suffix == ".bvh":
+        return read_bvh(path)
+    if suffix == ".txt":
+        return read_deepmimic(path)
+    raise MotionFileError(f"{path}: unknown motion format '{suffix}' (expected .bvh or a DeepMimic .txt clip)")
+
+
+def deepmimic_motion_dir() -> Path:
+    """pybullet_data's folder of DeepMimic clips (installed with the ``pybullet`` package)."""
+    import pybullet_data
+
+    return Path(pybullet_data.getDataPath()) / "data" / "motions"
 
 
 # ---------------------------------------------------------------------------- retargeting

@@ -55,7 +55,7 @@ class SceneConfig:
     samples: int = 16
     aspect: str = "random"  # random | square | landscape | portrait
     denoise: bool = True
-    motion_files: list[str] | None = None  # BVH files; None: every file of DEFAULT_MOTION_DIR
+    motion_files: list[str] | None = None  # BVH files or DeepMimic clips; None: every .bvh of DEFAULT_MOTION_DIR
     max_occluders: int = 3
     distractor_probability: float = 0.3
     camera_jitter: bool = False
@@ -76,8 +76,8 @@ class SceneConfig:
         for path in self.resolved_motion_files():
             if not Path(path).is_file():
                 raise SynthError(f"motion file {path} does not exist")
-            if Path(path).suffix.lower() != ".bvh":
-                raise SynthError(f"motion file {path} is not a .bvh file")
+            if Path(path).suffix.lower() not in (".bvh", ".txt"):
+                raise SynthError(f"motion file {path} is neither a .bvh file nor a DeepMimic .txt clip")
 
     def resolved_motion_files(self) -> list[str]:
         if self.motion_files is not None:
@@ -172,20 +172,23 @@ def _resample(params: HumanParams, num_frames: int, rng: np.random.Generator, fr
             for j in range(flat.shape[1]):
                 res[:, j] = Slerp(keys, Rotation.from_rotvec(flat[:, j]))(times).as_rotvec()
         out[name] = torch.as_tensor(res.reshape((num_frames, *array.shape[1:])), dtype=value.dtype)
-    rate = (length - 1.0) / max(num_frames - 1.0, 1.0)
-    return HumanParams(**out), rate / frame_time if length > 1 else 30.0, {"start": 0, "rate": rate}
+    rate = (length - 1.0) / max(num_frames - 1.0, 1.0)  # source frames per output frame
+    return HumanParams(**out), 1.0 / (rate * frame_time) if length > 1 else 30.0, {"start": 0, "rate": rate}
 
 
 def sample_body_motion(model: HumanModel, identity: HumanParams, config: SceneConfig, rng: np.random.Generator
                        ) -> tuple[HumanParams, float, dict]:
-    """A CMU BVH clip retargeted onto this body (mirrored with probability 1/2), a random window
+    """A motion clip (CMU BVH or DeepMimic) retargeted onto this body (mirrored with probability 1/2), a random window
     of one of its continuous stretches (``BvhMotion.continuous_windows``: never across a cut),
     turned to a random heading and put on the floor (y = 0) at the origin."""
-    from holocap.model.motion import read_bvh, retarget_bvh
+    from holocap.model.motion import MotionFileError, read_motion, retarget_bvh
 
     files = config.resolved_motion_files()
     path = files[int(rng.integers(len(files)))]
-    motion = read_bvh(path)
+    try:
+        motion = read_motion(path)
+    except MotionFileError as error:
+        raise SynthError(str(error)) from error
     stretches = motion.continuous_windows()
     lengths = np.array([stop - start for start, stop in stretches], dtype=float)
     first, last = stretches[int(rng.choice(len(stretches), p=lengths / lengths.sum()))]
