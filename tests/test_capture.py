@@ -260,8 +260,9 @@ def test_the_detector_3d_pose_holds_the_articulation_of_a_single_view_only(model
 def test_a_confident_wrong_frame_is_filled_from_its_neighbours(model, generator):
     # One view, 8 frames; in frame 4 the detections of the whole skeleton jump 80 px to the side
     # with their usual σ (1 px). The consistency check flags the frame and leaves it out, so its
-    # body stays on its neighbours' track (scratch: 5 mm off it); without the check the fit follows
-    # the jump (25 mm).
+    # body stays on its neighbours' track (scratch: 7 mm off it); without the check the fit follows
+    # the jump (326 mm). The temporal term is off in both fits: it damps such a spike too (to 5 mm at
+    # its default weight, against 2.8 mm with the check; scratch), and what is tested here is the check.
     observations, cameras, truth, sets = synthetic_capture_problem(model, generator, frames=8)
     single = observations.select_cameras([0])
     mean = single.mean.copy()
@@ -276,7 +277,7 @@ def test_a_confident_wrong_frame_is_filled_from_its_neighbours(model, generator)
             joints = model(capture.params, landmark_sets=[body_joint_set()], vertices=False).landmarks["body_joints"]
         return float((joints[4] - 0.5 * (joints[3] + joints[5])).norm(dim=-1).mean())
 
-    options = CaptureOptions(iterations=15, estimate_time_offsets=False)
+    options = CaptureOptions(iterations=15, estimate_time_offsets=False, weights=FitWeights(temporal=0.0))
     checked = fit_observations(model, glitched, sizes, landmark_sets=sets, options=options)
     unchecked = fit_observations(model, glitched, sizes, landmark_sets=sets,
                                  options=replace(options, consistency_check=False))

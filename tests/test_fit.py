@@ -87,7 +87,6 @@ def test_landmark_energy_is_zero_at_the_truth_and_ignores_invisible(model, gener
     hidden = visible.clone()
     hidden[:, 1] = False
     assert landmark_energy(points, K, R, t, dist, shifted, sigma, hidden) == pytest.approx(full.item() / 2, rel=1e-3)
-    assert temporal_energy(points[:1]) == 0 and temporal_energy(points) > 0
     # Unseen landmarks may hold NaN (as Observations allow): energy and gradients stay finite.
     blurred = shifted.clone()
     blurred[~hidden] = float("nan")
@@ -150,6 +149,18 @@ def test_mismatched_inputs_are_refused(model, generator):
                       image_size=cameras.image_size)
     with pytest.raises(ValueError, match="do not match"):
         SequenceFit(model, [body_joint_set()], observations, renamed, truth)
+
+
+def test_the_temporal_energy_leaves_steady_motion_free_and_charges_jitter():
+    generator = torch.Generator().manual_seed(1)
+    start, velocity = torch.randn(1, 30, 3, generator=generator, dtype=torch.float64), torch.randn(30, 3, dtype=torch.float64)
+    steady = start + torch.arange(6, dtype=torch.float64)[:, None, None] * velocity  # a walk at constant speed
+    assert temporal_energy(steady) == pytest.approx(0.0, abs=1e-20)
+    jitter = 0.01 * torch.randn(steady.shape, generator=generator, dtype=torch.float64)
+    # Independent noise of σ per frame: each second difference has variance 6σ² per axis.
+    expected = 6 * 0.01 ** 2 * 4 * 30 * 3
+    assert temporal_energy(steady + jitter) == pytest.approx(expected, rel=0.25)
+    assert temporal_energy(steady[:2] + jitter[:2]) == 0  # two frames have no acceleration
 
 
 def test_the_size_relative_temporal_energy_cannot_be_lowered_by_shrinking_the_body():

@@ -516,7 +516,8 @@ class _SpanProblem:
         known calibration, or the rig of a long capture's first pass) stay fixed. The body shape is
         fitted unless ``fixed_shape`` (a window of a long capture) or the height fixes it. ``frame_gap``:
         the mean number of video frames between consecutive frames of the span; the temporal
-        weight is divided by its square, since motion between frames k apart is about k times larger.
+        weight is divided by its fourth power, since the acceleration the temporal term measures is
+        about k² times larger between frames k apart.
         ``offset_check``: time offsets to accept only if the initial rig's bundle adjustment explains
         the detections shifted by them better than unshifted ones (``observations``).
         """
@@ -595,7 +596,7 @@ class _SpanProblem:
             # demo skipping it changed the body MPJPE by 0.5 mm and saved 4-7 s (docs/BENCHMARKS.md).
             placed_on_points = placement.placed.mean() >= 0.5
             self._time("place on triangulation", stage_start)
-        weights = replace(options.weights, temporal=options.weights.temporal / frame_gap ** 2)
+        weights = replace(options.weights, temporal=options.weights.temporal / frame_gap ** 4)
         # The detector's 3D pose holds the articulation only where one view leaves depth free: with
         # several, the views fix it better than the detector does (Pose2Sim demo, body MPJPE 61.4 mm
         # without the term, 70.6 mm with it; docs/BENCHMARKS.md).

@@ -52,26 +52,30 @@ def landmark_spread(points: torch.Tensor) -> torch.Tensor:
 
 
 def temporal_energy(points: torch.Tensor, reference_spread: torch.Tensor | float | None = None) -> torch.Tensor:
-    """E_temp = Σ_f ‖p_f − p_{f−1}‖²: frame-to-frame motion of 3D points, against jitter.
+    """E_temp = Σ_f ‖p_{f+1} − 2 p_f + p_{f−1}‖²: the 3D landmarks' acceleration, against jitter.
 
-    The paper penalises the motion of projected points; holocap uses the 3D landmarks, which
-    does the same job without counting each motion once per camera. With ``reference_spread``
-    (the body's ``landmark_spread`` at the start), the motion is measured relative to the body's
-    size — × reference_spread / current spread — so that shrinking the body cannot lower the
-    energy: with a Cauchy-saturated landmark term it otherwise did (synthetic sequences shrank
-    from 1.6 to 0.6 m, docs/BENCHMARKS.md).
+    The paper penalises the frame-to-frame distance (velocity) of its vertices. That pulls every
+    moving landmark towards stillness: on the synthetic motion set (people walking, running,
+    kicking, turning at 24–60 fps) it made the fit worse than no temporal term at all, while the
+    second difference leaves steady motion free and still damps detector noise, whose second
+    differences are larger than its first (variance 6σ² against 2σ² for independent noise per frame);
+    docs/BENCHMARKS.md. holocap uses the 3D landmarks rather than projected points, which does the
+    same job without counting each motion once per camera. With ``reference_spread`` (the body's
+    ``landmark_spread`` at the start), the energy is measured relative to the body's size —
+    × reference_spread / current spread — so that shrinking the body cannot lower it: with a
+    Cauchy-saturated landmark term it otherwise did (synthetic sequences shrank from 1.6 to 0.6 m).
 
     Args:
         points: (F, L, 3).
     Returns:
-        () energy, 0 for a single frame.
+        () energy, 0 for fewer than 3 frames.
     """
-    if points.shape[0] < 2:
+    if points.shape[0] < 3:
         return points.new_zeros(())
-    motion = ((points[1:] - points[:-1]) ** 2).sum()
+    acceleration = ((points[2:] - 2.0 * points[1:-1] + points[:-2]) ** 2).sum()
     if reference_spread is None:
-        return motion
-    return motion * reference_spread / landmark_spread(points).clamp(min=1e-6)
+        return acceleration
+    return acceleration * reference_spread / landmark_spread(points).clamp(min=1e-6)
 
 
 def camera_drift_energy(centers: torch.Tensor, initial_centers: torch.Tensor) -> torch.Tensor:

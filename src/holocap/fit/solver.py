@@ -49,9 +49,10 @@ CAMERA_FOCAL = ("camera_log_focal",)
 class FitWeights:
     """Weights of the energy terms (the landmark term has weight 1)."""
 
-    # Per m² of landmark motion between frames. Swept on the Pose2Sim demo (docs/BENCHMARKS.md):
-    # body MPJPE 138 / 85 / 86 / 96 / 117 mm at 0 / 100 / 300 / 1000 / 3000, cameras alike.
-    temporal: float = 3.0e2
+    # Per m² of landmark acceleration (second difference over frames; ``temporal_energy``). Swept on
+    # the Pose2Sim demo, body MPJPE 61.5 / 60.4 / 61.1 / 61.9 mm at 300 / 1000 / 3000 / 10000 (the
+    # velocity term it replaced: 61.8 at 300), and on the synthetic motion set (docs/BENCHMARKS.md).
+    temporal: float = 1.0e3
     camera_drift: float = 1.0e2  # per m² of camera-centre motion
     # Per m² of articulation away from the detector's 3D pose (``detector_pose_energy``; single-view
     # captures). Synthetic 1-view PA-MPJPE 90.0 / 85.3 / 84.7 mm at 0 / 1000 / 3000 (docs/BENCHMARKS.md).
