@@ -270,6 +270,8 @@ def test_every_upright_deepmimic_clip_reads_as_one_continuous_take(clip):
     ('{"Frames": [[0.03, 1, 2]]}', "expected frames of 44 values"),
     ('{"Frames": [' + ", ".join(["[%g%s]" % (d, ", 0" * 43) for d in (0.03, 0.06, 0.03, 0.06, 0.0)]) + "]}",
      "frame durations are not one positive rate"),
+    ('{"Frames": [' + ", ".join(["[0.03%s]" % (", 0" * 43)] * 3) + "]}", "a zero quaternion for the joint 'Hips'"),
+    ('{"Frames": [[0.03, NaN' + ", 0" * 42 + "]]}", "frame 0 holds a value that is not a finite number"),
 ])
 def test_malformed_deepmimic_clips_raise_naming_the_file(tmp_path, text, problem):
     path = tmp_path / "clip.txt"

@@ -1,4 +1,4 @@
-"""Motion-capture poses for the model: a BVH reader and retargeting of CMU mocap onto `HumanModel`.
+"""Motion-capture poses for the model: a BVH reader, a DeepMimic clip reader and retargeting of CMU mocap onto `HumanModel`.
 
 ``read_bvh(path)`` parses a BVH file into `BvhMotion` (hierarchy, frame time, per-joint Euler
 rotations and the root's translation). ``retarget_bvh(model, motion)`` turns it into
@@ -287,6 +287,21 @@ _URDF_METRES = 0.25
 # joint's rotation: 4 for a quaternion, 1 for a revolute angle about z, none for a rigid joint.
 # Joints the humanoid lacks (LowerBack, Neck, the head's and hand's ends, the clavicles, the toes)
 # are rigid points placed on its segments, so that every mapped source segment has a direction.
+def _deepmimic_side(side: str, sign: float, hip: int, knee: int, ankle: int, shoulder: int, elbow: int):
+    """One side's leg and arm (``sign``: +1 right, at +z; -1 left), rows of `_DEEPMIMIC_SKELETON`."""
+    return (
+        (f"{side}UpLeg", "Hips", (0.0, 0.0, sign * 0.339548), tuple(range(hip, hip + 4))),
+        (f"{side}Leg", f"{side}UpLeg", (0.0, -1.686184, 0.0), (knee,)),
+        (f"{side}Foot", f"{side}Leg", (0.0, -1.63948, 0.0), tuple(range(ankle, ankle + 4))),
+        (f"{side}ToeBase", f"{side}Foot", (0.44, -0.18, 0.0), ()),  # the foot box's ball, near its front
+        (f"{side}Shoulder", "Spine1", (-0.0962, 0.526212, sign * 0.2), ()),  # the clavicle's inner end
+        (f"{side}Arm", f"{side}Shoulder", (0.0, 0.0, sign * 0.53244), tuple(range(shoulder, shoulder + 4))),
+        (f"{side}ForeArm", f"{side}Arm", (0.0, -1.099152, 0.0), (elbow,)),
+        (f"{side}Hand", f"{side}ForeArm", (0.0, -1.035788, 0.0), ()),  # the wrist, rigid
+        (f"{side}HandIndex1", f"{side}Hand", (0.0, -0.32, 0.0), ()),  # the hand sphere's far side
+    )
+
+
 _DEEPMIMIC_SKELETON: tuple[tuple[str, str | None, tuple[float, float, float], tuple[int, ...]], ...] = (
     ("Hips", None, (0.0, 0.0, 0.0), (4, 5, 6, 7)),
     ("LowerBack", "Hips", (0.0, 0.0, 0.0), ()),
@@ -296,19 +311,8 @@ _DEEPMIMIC_SKELETON: tuple[tuple[str, str | None, tuple[float, float, float], tu
     ("Neck1", "Neck", (0.0, 0.447788, 0.0), (12, 13, 14, 15)),  # the neck joint
     ("Head", "Neck1", (0.0, 0.35, 0.0), ()),  # the head sphere's centre is 0.7 above the neck joint
     ("Head" + END_SITE_SUFFIX, "Head", (0.0, 0.76, 0.0), ()),  # its top (radius 0.41)
-    *[joint for side, sign, columns in (("Right", 1.0, (16, 20, 21, 25, 29)), ("Left", -1.0, (30, 34, 35, 39, 43)))
-      for hip, knee, ankle, shoulder, elbow in [columns]
-      for joint in (
-          (f"{side}UpLeg", "Hips", (0.0, 0.0, sign * 0.339548), tuple(range(hip, hip + 4))),
-          (f"{side}Leg", f"{side}UpLeg", (0.0, -1.686184, 0.0), (knee,)),
-          (f"{side}Foot", f"{side}Leg", (0.0, -1.63948, 0.0), tuple(range(ankle, ankle + 4))),
-          (f"{side}ToeBase", f"{side}Foot", (0.44, -0.18, 0.0), ()),  # the foot box's ball, near its front
-          (f"{side}Shoulder", "Spine1", (-0.0962, 0.526212, sign * 0.2), ()),  # the clavicle's inner end
-          (f"{side}Arm", f"{side}Shoulder", (0.0, 0.0, sign * 0.53244), tuple(range(shoulder, shoulder + 4))),
-          (f"{side}ForeArm", f"{side}Arm", (0.0, -1.099152, 0.0), (elbow,)),
-          (f"{side}Hand", f"{side}ForeArm", (0.0, -1.035788, 0.0), ()),  # the wrist, rigid
-          (f"{side}HandIndex1", f"{side}Hand", (0.0, -0.32, 0.0), ()),  # the hand sphere's far side
-      )],
+    *_deepmimic_side("Right", 1.0, hip=16, knee=20, ankle=21, shoulder=25, elbow=29),
+    *_deepmimic_side("Left", -1.0, hip=30, knee=34, ankle=35, shoulder=39, elbow=43),
 )
 
 
@@ -332,6 +336,9 @@ def read_deepmimic(path: str | Path) -> BvhMotion:
     if frames.ndim != 2 or frames.shape[1] != DEEPMIMIC_VALUES_PER_FRAME or len(frames) == 0:
         raise MotionFileError(f"{path}: expected frames of {DEEPMIMIC_VALUES_PER_FRAME} values, got an array "
                               f"of shape {frames.shape}")
+    if not np.isfinite(frames).all():
+        raise MotionFileError(f"{path}: frame {int(np.flatnonzero(~np.isfinite(frames).all(axis=1))[0])} holds a "
+                              "value that is not a finite number")
     # The last frame's duration is 0 in the clips (nothing follows it); a rare odd one (humanoid3d_roll
     # has one of 0.033 s among 0.017 s) is played at the clip's rate; most frames must share it.
     durations = frames[:-1, 0] if len(frames) > 1 else frames[:, 0]
@@ -349,7 +356,10 @@ def read_deepmimic(path: str | Path) -> BvhMotion:
             orders.append("")
             continue
         if len(columns) == 4:  # (w, x, y, z) -> scipy's (x, y, z, w)
-            local = Rotation.from_quat(frames[:, list(columns[1:]) + [columns[0]]])
+            quaternions = frames[:, list(columns[1:]) + [columns[0]]]
+            if (np.linalg.norm(quaternions, axis=1) < 1e-6).any():
+                raise MotionFileError(f"{path}: a zero quaternion for the joint '{names[joint]}'")
+            local = Rotation.from_quat(quaternions)
         else:
             local = Rotation.from_rotvec(frames[:, columns[0], None] * np.array([0.0, 0.0, 1.0]))
         turned = DEEPMIMIC_TO_MODEL @ local.as_matrix() @ DEEPMIMIC_TO_MODEL.T
