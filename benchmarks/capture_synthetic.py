@@ -20,7 +20,8 @@ truth, in mm:
   each region aligned on its own;
 * with several views, the largest error of the cameras' rotations relative to the reference camera;
   with any, the largest focal-length error (%) and the fitted height's error (%) against the
-  rendered person's (the model's height for the true body shape).
+  rendered person's (the model's height for the true body shape), and the share of the
+  detections the consistency check left out (%).
 
 ``--ablations`` adds, with all views and with one view, the paper's ablations (no DNN init, no
 optimisation, uniform σ, no pose prior, no temporal term), holocap's own (no left/right
@@ -241,6 +242,9 @@ def main() -> None:
                     if len(capture.cameras) >= 2:
                         result["rig_rotation_max_deg"] = rig_rotation_error(capture.cameras, cameras, reference)
                     result["height_error_percent"] = (capture.summary["height_m"] / true_height - 1) * 100
+                    if capture.summary["outlier_detections"] is not None:  # readings the consistency check left out
+                        result["outliers_left_out_percent"] = (100.0 * sum(capture.summary["outlier_detections"].values())
+                                                               / max(int(observed.visible.sum()), 1))
                     true_focal = cameras.select(list(capture.cameras.names)).focal.double()
                     result["focal_error_max_percent"] = float(
                         (capture.cameras.focal.double() / true_focal - 1).abs().max() * 100)
@@ -251,7 +255,7 @@ def main() -> None:
     if arguments.json is not None:
         arguments.json.write_text(json.dumps([row for rows in table.values() for row in rows], indent=1))
     keys = ["mpjpe_camera_aligned", "pa_mpjpe", "pa_mpjpe_glitched", "pelvis_aligned_mpjpe", "acceleration_error", "pa_mpvpe_full", "pa_mpvpe_body",
-            "pa_mpvpe_hands", "pa_mpvpe_face", "rig_rotation_max_deg", "focal_error_max_percent", "height_error_percent"]
+            "pa_mpvpe_hands", "pa_mpvpe_face", "rig_rotation_max_deg", "focal_error_max_percent", "height_error_percent", "outliers_left_out_percent"]
     print("| views | variant | " + " | ".join(keys) + " | sequences |")
     print("|---:|---|" + "---:|" * (len(keys) + 1))
     for (count, name), rows in sorted(table.items(), key=lambda item: (-item[0][0], item[0][1] != "full")):
