@@ -19,7 +19,8 @@ temporal term, consistency check and self-calibration meet motion as videos have
 
     .venv/bin/python benchmarks/synthetic/make_benchmark_set.py --motion-set --out out/synth_motion
 
-(4 sequences x 4 views x 40 frames at 540p, 8 samples, same seed: about 40 minutes on 2 cores.)
+(4 sequences x 4 views x 40 frames at 540p, 8 samples, same seed: 4701 s on the shared 2-core VM
+beside other jobs, 2026-12-14; the seed drew a run, a spin, a run again and a walk.)
 """
 
 from __future__ import annotations
