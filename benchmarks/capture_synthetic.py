@@ -145,10 +145,10 @@ def rig_rotation_error(estimated, true, reference: str) -> float:
 
 
 def variants(observations, cameras, chosen: list[int], iterations: int, priors: dict, ablations: bool,
-             weights: FitWeights):
-    """(name, observations, options, priors) per run: the full method (with ``weights``), and with
-    ``ablations`` the paper's ablations plus the diagnostics."""
-    full = CaptureOptions(iterations=iterations, estimate_time_offsets=False, weights=weights)
+             weights: FitWeights, fps: float):
+    """(name, observations, options, priors) per run: the full method (with ``weights``, at the
+    scene's frame rate ``fps``), and with ``ablations`` the paper's ablations plus the diagnostics."""
+    full = CaptureOptions(iterations=iterations, estimate_time_offsets=False, weights=weights, fps=fps)
     yield "full", observations, full, priors
     if not ablations:
         return
@@ -215,7 +215,8 @@ def main() -> None:
                 for name, observed, options, used_priors in variants(
                         subset, cameras, chosen, arguments.iterations, priors,
                         (arguments.ablations and count in (len(names), 1)) or arguments.variants is not None,
-                        FitWeights() if arguments.temporal is None else FitWeights(temporal=arguments.temporal)):
+                        FitWeights() if arguments.temporal is None else FitWeights(temporal=arguments.temporal),
+                        float(info["fps"])):
                     if arguments.variants is not None and name not in arguments.variants.split(","):
                         continue
                     try:

@@ -290,3 +290,23 @@ def test_a_confident_wrong_frame_is_filled_from_its_neighbours(model, generator)
     assert checked.frame_confidence[4] < 0.5 < checked.frame_confidence[[3, 5]].min()
     assert jump_of_frame_4(checked) < 0.3 * jump_of_frame_4(unchecked), (jump_of_frame_4(checked),
                                                                            jump_of_frame_4(unchecked))
+
+
+def test_the_temporal_weight_makes_a_motion_cost_the_same_at_any_frame_rate():
+    # One second of the same smooth motion filmed at 24, 30 and 60 fps: scaled to each rate, the
+    # temporal term charges it alike (the discretised ∫‖a‖² dt), where one per-frame weight would
+    # charge the 24 fps frames (60/24)³ ≈ 15.6 times more.
+    from holocap.fit.capture import temporal_weight_at
+    from holocap.fit.energies import temporal_energy
+
+    def filmed(rate):
+        times = torch.arange(int(rate) + 1, dtype=torch.float64)[:, None, None] / rate
+        phases = torch.linspace(0.0, 3.0, 12, dtype=torch.float64)[None, :, None]
+        return torch.cat([0.3 * torch.sin(4.0 * times + phases), 0.2 * torch.cos(3.0 * times + phases),
+                          0.5 * times + 0.0 * phases], dim=-1)  # (F, 12, 3): swinging while walking
+
+    costs = {rate: temporal_weight_at(1000.0, rate) * float(temporal_energy(filmed(rate))) for rate in (24, 30, 60)}
+    assert costs[24] == pytest.approx(costs[60], rel=0.1) and costs[30] == pytest.approx(costs[60], rel=0.1)
+    assert temporal_weight_at(1000.0, 60.0) == 1000.0  # the rate the weight was swept at
+    unscaled = {rate: float(temporal_energy(filmed(rate))) for rate in (24, 60)}
+    assert unscaled[24] > 10 * unscaled[60]

@@ -71,7 +71,8 @@ class CaptureOptions:
 
     iterations: L-BFGS iterations of the placement and camera stages (the body stage gets twice).
     height: the subject's height in metres, when known: it fixes the scale of the scene.
-    fps: frame rate for time offsets (None: from the observations' timestamps).
+    fps: frame rate of the inputs, for time offsets and the temporal term's weight (None: from the
+        observations' timestamps, which image folders take as 30 fps).
     estimate_time_offsets: estimate per-camera offsets from 2D motion (several views).
     intrinsics: (C, 3, 3) known camera matrices, one per input view, instead of the field-of-view
         prior (``holocap.camera.default_intrinsics``); they are then kept fixed.
@@ -369,8 +370,8 @@ def fit_observations(model: HumanModel, observations: Observations, image_sizes:
                    "body breaking from its track): left out, filled from the frames around them", warnings_list)
 
     time_offsets, offset_check = np.zeros(count), None
+    fps = options.fps or _fps(observations)
     if options.estimate_time_offsets and count > 1:
-        fps = options.fps or _fps(observations)
         body_set = observations.landmark_sets[0][0]
         estimated, _ = estimate_time_offsets(observations, body_set, fps, reference=reference)
         whole_frames = np.round(estimated * fps)
@@ -381,7 +382,7 @@ def fit_observations(model: HumanModel, observations: Observations, image_sizes:
             observations, time_offsets = apply_time_offsets(observations, estimated, fps), estimated
     body_shape = (shape_for_height(model, options.height) if options.height is not None
                   else model.neutral_params(1).body_shape)
-    span = _SpanProblem(model, landmark_sets, priors, options, K, reference, image_sizes, progress,
+    span = _SpanProblem(model, landmark_sets, priors, options, K, reference, image_sizes, fps, progress,
                         timings, warnings_list, eye_contact(model))
     window = options.window
     if window is None or frames <= window:
@@ -497,6 +498,7 @@ class _SpanProblem:
     K: torch.Tensor
     reference: int
     image_sizes: np.ndarray
+    frame_rate: float  # of the inputs (frames per second)
     progress: object
     timings: dict
     warnings: list[str]
@@ -515,9 +517,8 @@ class _SpanProblem:
         then kept (or, without self-calibration, refined with the body in stage 3). ``cameras`` (a
         known calibration, or the rig of a long capture's first pass) stay fixed. The body shape is
         fitted unless ``fixed_shape`` (a window of a long capture) or the height fixes it. ``frame_gap``:
-        the mean number of video frames between consecutive frames of the span; the temporal
-        weight is divided by its fourth power, since the acceleration the temporal term measures is
-        about k² times larger between frames k apart.
+        the mean number of video frames between consecutive frames of the span, which divides the
+        frame rate the temporal term's weight is scaled to (``temporal_weight_at``).
         ``offset_check``: time offsets to accept only if the initial rig's bundle adjustment explains
         the detections shifted by them better than unshifted ones (``observations``).
         """
@@ -596,7 +597,8 @@ class _SpanProblem:
             # demo skipping it changed the body MPJPE by 0.5 mm and saved 4-7 s (docs/BENCHMARKS.md).
             placed_on_points = placement.placed.mean() >= 0.5
             self._time("place on triangulation", stage_start)
-        weights = replace(options.weights, temporal=options.weights.temporal / frame_gap ** 4)
+        weights = replace(options.weights, temporal=temporal_weight_at(options.weights.temporal,
+                                                                       self.frame_rate / frame_gap))
         # The detector's 3D pose holds the articulation only where one view leaves depth free: with
         # several, the views fix it better than the detector does (Pose2Sim demo, body MPJPE 61.4 mm
         # without the term, 70.6 mm with it; docs/BENCHMARKS.md).
@@ -680,6 +682,21 @@ class _SpanProblem:
 
     def _warn(self, message: str) -> None:
         _warn(message, self.warnings)
+
+
+# The frame rate at which ``FitWeights.temporal`` applies as it is: the Pose2Sim demo's, on which it was swept.
+TEMPORAL_REFERENCE_FPS = 60.0
+
+
+def temporal_weight_at(weight: float, frame_rate: float) -> float:
+    """The temporal term's weight for frames ``frame_rate`` per second: ``weight`` × (rate / 60)³.
+
+    Why the cube: the term is a prior on the motion's acceleration, ∫ ‖a‖² dt over the sequence,
+    which over frames Δt = 1 / rate apart is Σ_f ‖Δ²p_f‖² rate³ (a = Δ²p · rate², dt = 1 / rate).
+    A per-frame weight fixed at the demo's 60 fps penalised the same motion 6.3 times harder per
+    frame at 24 fps and dragged a spin's limbs (synthetic motion set, docs/BENCHMARKS.md).
+    """
+    return weight * (frame_rate / TEMPORAL_REFERENCE_FPS) ** 3
 
 
 def window_spans(frames: int, window: int, overlap: int) -> list[tuple[int, int]]:

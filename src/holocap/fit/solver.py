@@ -49,9 +49,10 @@ CAMERA_FOCAL = ("camera_log_focal",)
 class FitWeights:
     """Weights of the energy terms (the landmark term has weight 1)."""
 
-    # Per m² of landmark acceleration (second difference over frames; ``temporal_energy``). Swept on
-    # the Pose2Sim demo, body MPJPE 61.5 / 60.4 / 61.1 / 61.9 mm at 300 / 1000 / 3000 / 10000 (the
-    # velocity term it replaced: 61.8 at 300), and on the synthetic motion set (docs/BENCHMARKS.md).
+    # Per m² of landmark acceleration (second difference over frames; ``temporal_energy``) at 60 fps;
+    # the capture scales it to its frame rate (``holocap.fit.capture.temporal_weight_at``). Swept on
+    # the Pose2Sim demo (60 fps), body MPJPE 61.5 / 60.4 / 61.1 / 61.9 mm at 300 / 1000 / 3000 / 10000
+    # (the velocity term it replaced: 61.8 at 300), and on the synthetic motion set (docs/BENCHMARKS.md).
     temporal: float = 1.0e3
     camera_drift: float = 1.0e2  # per m² of camera-centre motion
     # Per m² of articulation away from the detector's 3D pose (``detector_pose_energy``; single-view
