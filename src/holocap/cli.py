@@ -231,6 +231,9 @@ def capture(
     window: int = typer.Option(200, min=10, help="Longer videos are fitted in windows of this many frames."),
     overlap: int = typer.Option(20, min=0, help="Frames shared by consecutive windows (cross-faded)."),
     stop: int = typer.Option(None, min=2, help="Use only the first STOP frames of every input."),
+    fps: float = typer.Option(None, min=1.0, help="The inputs' frame rate, for image folders (taken as 30 fps "
+                                                  "otherwise; videos give their own): time offsets and the "
+                                                  "temporal smoothing are set in seconds."),
     calibration: Path = typer.Option(None, help="A known calibration (cameras.json or Qualisys .qca.txt), "
                                                 "kept as it is; cameras matched to inputs by name, else in order."),
     same_lens: bool = typer.Option(False, "--same-lens", help="All cameras are one make and model at one zoom: "
@@ -258,7 +261,7 @@ def capture(
         cameras = None if calibration is None else load_calibration(calibration)
         model = HumanModel()
         options = CaptureOptions(iterations=iterations, height=height, window=window, overlap=overlap,
-                                 cameras=cameras, same_lens=same_lens)
+                                 cameras=cameras, same_lens=same_lens, fps=fps)
         result = capture_inputs(inputs, out, options, model=model, stop=stop,
                                 detector=MediaPipeHolistic(mirror_average=mirror_average))
         animation = export_capture(out, "glb", model=model)  # what animators open first
