@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
+import roma
 import torch
 
 from holocap.fit.mirror import (label_mirror, mirror_permutation, reading_switches, relabel_swapped_readings,
@@ -57,6 +58,27 @@ def test_swapped_frames_of_a_view_are_found_and_relabelled(model, generator):
     # Correct readings are left alone.
     _, swapped = relabel_swapped_readings(observations, sets, cameras.K.numpy(), reference=0)
     assert not swapped.any()
+
+
+def test_a_misread_pose_that_neither_reading_explains_is_not_a_switch(model, generator):
+    observations, _, _, _ = synthetic_capture_problem(model, generator, frames=8)
+    labels = list(observations.world_pose_labels)
+    world = observations.world_pose[:, 1].astype(np.float64)
+    # From frame 4 on, the detector's pose turned by 165° about a tilted axis: a misreading that
+    # its other reading (left and right exchanged, depth turned round) brings down, but not under
+    # 90° (as on a synthetic run: 165° against 151°).
+    axis = np.array([0.8, 0.26, 0.54]) / np.linalg.norm([0.8, 0.26, 0.54])
+    turn = roma.rotvec_to_rotmat(torch.as_tensor(axis * np.radians(165.0))).numpy()
+    misread = world.copy()
+    misread[4:] = world[4:] @ turn.T
+
+    def degrees_between(a, b):
+        rotation, _ = roma.rigid_points_registration(torch.as_tensor(a), torch.as_tensor(b))
+        return float(np.degrees(roma.rotmat_geodesic_distance(rotation, torch.eye(3, dtype=torch.float64))))
+
+    kept, other = degrees_between(misread[3], misread[4]), degrees_between(misread[3], swapped_world_pose(misread[4], labels))
+    assert 90.0 < other < kept, (other, kept)
+    assert not reading_switches(misread, labels).any()
 
 
 def test_a_view_that_found_the_other_hand_is_not_turned_round(model, generator):

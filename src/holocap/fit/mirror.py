@@ -102,7 +102,11 @@ def reading_switches(world_pose: np.ndarray, labels: list[str]) -> np.ndarray:
     """(F,) one view's reading of each frame relative to its first seen frame (True: the other one).
 
     The subject cannot turn by more than SWITCH_DEGREES between two frames, so a larger jump of the
-    detector's 3D pose that its other reading avoids is a switch of reading. world_pose: (F, N, 3).
+    detector's 3D pose that its other reading brings under SWITCH_DEGREES is a switch of reading.
+    A jump that neither reading explains is a misread pose, not a switch: on a synthetic run the
+    detector's pose turned 165° between two frames, 151° read the other way, and taking that for a
+    switch turned the last 35 of 40 frames round (one view's PA-MPJPE 245 mm instead of 95;
+    docs/BENCHMARKS.md). world_pose: (F, N, 3).
     """
     relative = np.zeros(len(world_pose), dtype=bool)
     seen = np.flatnonzero(np.isfinite(world_pose).all(-1).sum(-1) >= MIN_WORLD_POINTS)
@@ -120,7 +124,7 @@ def reading_switches(world_pose: np.ndarray, labels: list[str]) -> np.ndarray:
     for pair, frame in enumerate(seen[1:]):
         kept, other = int(state), int(not state)  # the previous frame was read as the state says
         if (defined[kept, kept][pair] and defined[kept, other][pair] and turn[kept, kept][pair] > np.radians(SWITCH_DEGREES)
-                and turn[kept, other][pair] < turn[kept, kept][pair]):
+                and turn[kept, other][pair] < np.radians(SWITCH_DEGREES)):
             state = not state
         relative[frame] = state
     return relative
