@@ -693,8 +693,8 @@ def temporal_weight_at(weight: float, frame_rate: float) -> float:
 
     Why the cube: the term is a prior on the motion's acceleration, ∫ ‖a‖² dt over the sequence,
     which over frames Δt = 1 / rate apart is Σ_f ‖Δ²p_f‖² rate³ (a = Δ²p · rate², dt = 1 / rate).
-    A per-frame weight fixed at the demo's 60 fps penalised the same motion 6.3 times harder per
-    frame at 24 fps and dragged a spin's limbs (synthetic motion set, docs/BENCHMARKS.md).
+    A per-frame weight fixed at the demo's 60 fps charged the same second of motion (60/24)³ ≈ 15.6
+    times harder at 24 fps and dragged a spin's limbs (synthetic motion set, docs/BENCHMARKS.md).
     """
     return weight * (frame_rate / TEMPORAL_REFERENCE_FPS) ** 3
 
