@@ -20,6 +20,13 @@ true mesh's projected landmarks (mean pixel distance). The figures are
   length free: how far from the truth the detections pull it (largest rotation error relative to
   the reference camera, degrees; largest focal error, %).
 
+* **crop correlation**: per landmark set, the intraclass correlation ρ of the detections' errors
+  (against the true mesh's embedded landmarks, in units of each detection's σ) within one view's
+  reading of a frame, from how much the set's mean error exceeds what independent errors would
+  leave (view-frames with 5 or more points seen, errors beyond 6 σ left out); its design effect
+  1 + (n − 1) ρ says how many independent readings n correlated points are worth, and the σ factor
+  √(design effect / the body's) is what ``FitWeights.face_sigma_scale`` is set from.
+
 Neither the body model nor its priors take part: the figures bound what fitting these
 detections' reprojection can reach, scene by scene, and set the capture's errors
 (``capture_synthetic.py``) against them.
@@ -88,6 +95,43 @@ def triangulation_errors(observations, cameras, truth: np.ndarray) -> dict:
             "median_error_per_landmark_mm": np.round(np.nanmedian(error, axis=0), 1).tolist()}
 
 
+# Normalised errors beyond this many σ are gross failures, which the fit's robust loss caps; they
+# would swamp the correlation of ordinary errors.
+GROSS_ERROR_SIGMA = 6.0
+
+
+def crop_error_moments(observations, cameras, truth: dict[str, np.ndarray]) -> dict[str, list[tuple]]:
+    """Per set and view-frame with 5 or more points seen: (squared mean of the normalised errors,
+    mean squared normalised error, points) — the moments ``crop_correlation`` pools.
+
+    truth: per set, (F, L, 3) the true mesh's embedded landmarks in the world."""
+    frames, count = observations.shape[:2]
+    moments: dict[str, list[tuple]] = {}
+    for name, points in truth.items():
+        rows = observations.set_slice(name)
+        pixels = cameras.project(torch.as_tensor(points[:frames, None]).expand(frames, count, -1, 3)).pixels.numpy()
+        normalised = (observations.mean[:, :, rows] - pixels) / observations.sigma[:, :, rows, None]
+        for frame, view in zip(*np.nonzero(observations.visible[:, :, rows].sum(-1) >= 5)):
+            errors = normalised[frame, view][observations.visible[frame, view, rows]]
+            errors = errors[np.linalg.norm(errors, axis=-1) < GROSS_ERROR_SIGMA]
+            if len(errors) >= 5:  # per axis: E[mean²] = σ²(ρ + (1 − ρ) / n) for equicorrelated errors
+                moments.setdefault(name, []).append(((errors.mean(0) ** 2).mean(), (errors ** 2).mean(), len(errors)))
+    return moments
+
+
+def crop_correlation(moments: dict[str, list[tuple]]) -> dict[str, dict]:
+    """Intraclass correlation, design effect and σ factor relative to the body, per set."""
+    result = {}
+    for name, rows in moments.items():
+        mean_squared, squared, points = np.mean(np.asarray(rows, dtype=float), axis=0)
+        rho = (mean_squared / squared - 1 / points) / (1 - 1 / points)
+        result[name] = {"view_frames": len(rows), "points": float(points), "rho": float(rho),
+                        "design_effect": float(1 + (points - 1) * rho)}
+    for row in result.values():
+        row["sigma_factor_vs_body"] = float(np.sqrt(row["design_effect"] / result[BODY]["design_effect"]))
+    return result
+
+
 def rig_errors(observations, cameras, reference: int) -> dict:
     """The bundle adjustment started at the true rig: where it ends, extrinsics only and focal lengths free."""
     result = {}
@@ -105,12 +149,12 @@ def rig_errors(observations, cameras, reference: int) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("dataset", type=Path)
-    parser.add_argument("--json", type=Path, default=None, help="write every scene's figures here")
+    parser.add_argument("--json", type=Path, default=None, help="write every scene's figures and the crop correlation here")
     add_reading_options(parser)
     arguments = parser.parse_args()
     detector = MediaPipeHolistic(mirror_average=arguments.mirror_average)
     model = HumanModel()
-    rows = []
+    rows, moments = [], {}
     with tempfile.TemporaryDirectory() as scratch:
         for scene in sorted(arguments.dataset.glob("scene_*")):
             info = json.loads((scene / "scene.json").read_text())
@@ -120,10 +164,11 @@ def main() -> None:
             if len(observations.timestamps) < info["num_frames"]:
                 print(f"{scene.name}: not every frame rendered, skipped")
                 continue
-            with torch.no_grad():
-                truth = model(HumanParams.load(scene / "params.npz"), landmark_sets=[packaged_landmark_set(BODY)])
-            truth = truth.landmarks[BODY].double().numpy()
             sets = [packaged_landmark_set(name) for name, _ in observations.landmark_sets]
+            with torch.no_grad():
+                true_sets = model(HumanParams.load(scene / "params.npz"), landmark_sets=sets, vertices=False).landmarks
+            true_sets = {name: points.double().numpy() for name, points in true_sets.items()}
+            truth = true_sets[BODY]
             reference = int(np.argmax(observations.visible.sum(axis=(0, 2))))  # as the capture chooses it
             swapped = true_swaps(observations, cameras, truth)
             _, flipped = relabel_swapped_readings(observations, sets, cameras.K.double().numpy(), reference)
@@ -133,6 +178,8 @@ def main() -> None:
                    "relabelled_wrongly": (flipped != swapped).sum(0).tolist()}
             row.update(triangulation_errors(observations, cameras, truth))
             row["rig"] = rig_errors(observations, cameras, reference)
+            for name, values in crop_error_moments(observations, cameras, true_sets).items():
+                moments.setdefault(name, []).extend(values)
             rows.append(row)
             print(f"{scene.name} ({row['motion']}): frames read swapped per view {row['swapped_frames']}, "
                   f"relabelled {row['relabelled_frames']}, wrongly {row['relabelled_wrongly']}; triangulated PA-MPJPE {row['pa_mpjpe_landmarks']:.1f} mm "
@@ -140,8 +187,13 @@ def main() -> None:
                   f"rig from the truth: {row['rig']['extrinsics']['rotation_max_deg']:.1f}° (extrinsics), "
                   f"{row['rig']['focal_free']['rotation_max_deg']:.1f}° and focal "
                   f"{row['rig']['focal_free']['focal_max_percent']:.1f}% (focal lengths free)", flush=True)
+    correlation = crop_correlation(moments) if BODY in moments else {}
     if arguments.json is not None:
-        arguments.json.write_text(json.dumps(rows, indent=1))
+        arguments.json.write_text(json.dumps({"scenes": rows, "crop_correlation": correlation}, indent=1))
+    for name, row in correlation.items():
+        print(f"crop correlation, {name}: rho {row['rho']:.3f} over {row['view_frames']} view-frames of "
+              f"{row['points']:.0f} points, design effect {row['design_effect']:.1f}, "
+              f"σ factor vs the body {row['sigma_factor_vs_body']:.2f}")
     if rows:
         print(f"mean: triangulated PA-MPJPE {np.mean([r['pa_mpjpe_landmarks'] for r in rows]):.1f} mm, limbs "
               f"{np.mean([r['pa_mpjpe_limbs'] for r in rows]):.1f} mm; rig rotation from the truth "

@@ -229,3 +229,64 @@ def test_the_eyelid_energy_pushes_a_lid_out_of_the_eyeball(model):
     # It moves the expressions that push the lid in, by a little: the lid leaves the eyeball, the
     # face keeps its expression.
     assert (expression.detach() - start).abs().max() < 0.5
+
+
+def test_a_misreading_moves_one_views_crop_rigidly_in_its_camera_axes():
+    from holocap.fit.energies import misread_energy, misread_points
+
+    generator = torch.Generator().manual_seed(3)
+    points = torch.randn(2, 10, 3, dtype=torch.float64, generator=generator)
+    R = roma.random_rotmat(3, dtype=torch.float64, generator=generator)
+    crop = slice(4, 9)
+    misread = torch.zeros(2, 3, 6, dtype=torch.float64)
+    assert torch.allclose(misread_points(points, crop, misread, R), points[:, None].expand(2, 3, 10, 3))
+    assert misread_energy(misread, 0.1, 0.02) == 0
+    misread[1, 2] = torch.tensor([0.0, 0.0, 0.3, 0.01, -0.02, 0.05], dtype=torch.float64)
+    seen = misread_points(points, crop, misread, R)
+    untouched = torch.ones(2, 3, 10, dtype=torch.bool)
+    untouched[1, 2, crop] = False
+    assert torch.allclose(seen[untouched], points[:, None].expand(2, 3, 10, 3)[untouched])
+    # In view 2's axes the crop turned 0.3 rad about the camera's z axis about its centroid, then moved by τ.
+    before = (points[1, crop] - points[1, crop].mean(0)) @ R[2].T
+    after = (seen[1, 2, crop] - points[1, crop].mean(0)) @ R[2].T
+    expected = before @ roma.rotvec_to_rotmat(misread[1, 2, :3]).T + misread[1, 2, 3:]
+    assert torch.allclose(after, expected, atol=1e-12)
+    assert misread_energy(misread, 0.1, 0.02) == pytest.approx(0.5 * (0.3 ** 2 / 0.1 ** 2 + 0.003 / 0.02 ** 2))
+
+
+def test_the_face_crops_misreading_is_taken_up_instead_of_turning_the_head(model, generator):
+    """One view's face points, read 8° turned as a crop detector misreads a head, with σ as small as
+    the face mesh's: counted independently they drag the head after them; the misreading nuisance
+    takes the turn up and leaves the head where the body's points put it."""
+    cameras = look_at_cameras([[0.0, 0.3, 3.0], [2.6, 0.4, 1.5]])
+    truth = model.neutral_params(1)
+    joints = body_joint_set()
+    with torch.no_grad():
+        rest = model(truth, landmark_sets=[joints]).vertices[0]
+        head = model(truth, landmark_sets=[joints]).landmarks["body_joints"][0, joints.index("head")]
+    front = torch.nonzero((rest[:, 1] > head[1] - 0.05) & (rest[:, 2] > head[2] + 0.05))[:, 0]
+    rows = front[torch.randperm(len(front), generator=generator)[:60]].numpy()[:, None]
+    face = LandmarkSet("test_face", tuple(f"f{i}" for i in range(60)), rows, np.ones((60, 1)), model.num_vertices)
+    observations = synthetic_observations(model, truth, cameras, [joints, face], 0.0, generator)
+    with torch.no_grad():  # view 0 reads the face turned 8° about the camera's vertical axis
+        points = model(truth, landmark_sets=[face], vertices=False).landmarks["test_face"][0].double()
+        R, t = cameras.R[0], cameras.t[0]
+        camera_points = points @ R.T + t
+        centre = camera_points.mean(0)
+        turned = (camera_points - centre) @ roma.rotvec_to_rotmat(torch.tensor([0.0, 0.14, 0.0])).double().T + centre
+        pixels = turned @ cameras.K[0].T
+    mean, sigma = observations.mean.copy(), observations.sigma.copy()
+    mean[0, 0, len(joints):] = (pixels[:, :2] / pixels[:, 2:]).numpy()
+    sigma[:, :, : len(joints)] = 3.0  # the body's points are coarse, the face mesh's fine
+    observations = Observations(camera_names=observations.camera_names, landmark_sets=observations.landmark_sets,
+                                mean=mean, sigma=sigma, visible=observations.visible, timestamps=observations.timestamps)
+    errors = {}
+    for name, degrees in (("independent", None), ("misread", 5.0)):
+        fit = SequenceFit(model, [joints, face], observations, cameras, truth, priors={"pose": small_pose_prior},
+                          weights=FitWeights(temporal=0.0, face_sigma_scale=1.0, face_misread_deg=degrees,
+                                             robust_scale=None))
+        fit.run([Stage("body", ("global_orient", "transl", "body_pose", "face_misread"), 60)])
+        with torch.no_grad():
+            fitted = model(fit.params(), landmark_sets=[joints], vertices=False).landmarks["body_joints"]
+        errors[name] = float((fitted[0, joints.index("head")] - head).norm())
+    assert errors["misread"] < 0.4 * errors["independent"], errors  # 2.9 against 0.84 mm when written

@@ -23,8 +23,8 @@ from holocap.camera import (Cameras, default_intrinsics, load_cameras_json, refi
                             save_cameras_json, triangulate_tracks)
 from holocap.fit.initialise import (PointPlacement, body_poses_in_view, placement_from_view_poses,
                                     placement_on_points, pose_from_3d_points, rig_from_view_poses)
-from holocap.fit.solver import (BODY_VARIABLES, PLACEMENT_VARIABLES, FitWeights, Prior, SequenceFit, Stage,
-                               StageReport, default_stages)
+from holocap.fit.solver import (BODY_VARIABLES, PLACEMENT_VARIABLES, READING_VARIABLES, FitWeights, Prior,
+                               SequenceFit, Stage, StageReport, default_stages)
 from holocap.fit.mirror import relabel_swapped_readings
 from holocap.fit.sync import apply_time_offsets, estimate_time_offsets
 from holocap.fit.world import apply_alignment, floor_alignment
@@ -610,7 +610,7 @@ class _SpanProblem:
             if placed_on_points and stage.name == "placement":
                 continue
             if rig_settled and stage.name == "cameras":
-                stage = Stage("refine", PLACEMENT_VARIABLES + BODY_VARIABLES, stage.iterations)
+                stage = Stage("refine", PLACEMENT_VARIABLES + BODY_VARIABLES + READING_VARIABLES, stage.iterations)
             if options.height is not None or fixed_shape:
                 stage = _without(stage, "body_shape")
             if options.intrinsics is not None:

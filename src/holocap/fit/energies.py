@@ -27,13 +27,14 @@ def landmark_energy(points: torch.Tensor, K: torch.Tensor, R: torch.Tensor, t: t
     outliers (a hand assigned to the wrong side, a face found in the background).
 
     Args:
-        points: (F, L, 3) model landmarks in world coordinates.
+        points: (F, L, 3) model landmarks in world coordinates, or (F, C, L, 3) where each view
+            sees its own (``misread_points``).
         K, R, t, dist: (C, 3, 3), (C, 3, 3), (C, 3), (C, 4) cameras.
         mean: (F, C, L, 2) observed pixels; sigma: (F, C, L) pixels; visible: (F, C, L) bool.
     Returns:
         () energy.
     """
-    projection = project_points(points[:, None], K, R, t, dist)  # (F, C, L, 2)
+    projection = project_points(points if points.dim() == 4 else points[:, None], K, R, t, dist)  # (F, C, L, 2)
     seen = visible & (projection.depth > MIN_DEPTH_M)
     # Unseen landmarks may hold NaN (Observations allow it): replace them before any arithmetic,
     # since torch.where passes NaN gradients from the branch it does not select.
@@ -76,6 +77,49 @@ def temporal_energy(points: torch.Tensor, reference_spread: torch.Tensor | float
     if reference_spread is None:
         return acceleration
     return acceleration * reference_spread / landmark_spread(points).clamp(min=1e-6)
+
+
+def misread_points(points: torch.Tensor, rows: slice, misread: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
+    """Each view's copy of the landmarks, the ``rows`` of one detector crop (the face mesh) moved
+    rigidly as that view's detector misread them.
+
+    Why: a crop detector's errors are not independent per point. MediaPipe's face mesh places its
+    478 points by one reading of the head's pose; when that reading is off by a few degrees, every
+    point moves together. Counted as 478 independent errors of σ ~1–2 px, that one misreading
+    outweighed the body's 33 points many times over, and the fit turned and moved the head to
+    follow it: with the true cameras on a synthetic walk, the face landmarks fitted closer than
+    the true body's (energy 7.6k vs 17.4k) while the head joint ended 52 mm off, 44 mm without the
+    face (docs/BENCHMARKS.md). A nuisance rigid motion per view and frame, held near zero by
+    ``misread_energy``, takes up the shared part; the rest of the pattern (expression, face shape,
+    the parallax of a turning head) still fits.
+
+    Args:
+        points: (F, L, 3) world landmarks.
+        rows: the crop's landmarks within L.
+        misread: (F, C, 6) per frame and view a rotation vector (radians) about the crop's centroid
+            and a translation (metres), both in the camera's axes.
+        R: (C, 3, 3) world-to-camera rotations.
+    Returns:
+        (F, C, L, 3) world landmarks as each view sees them.
+    """
+    frames, count = misread.shape[:2]
+    crop = points[:, rows]  # (F, N, 3)
+    centre = crop.mean(dim=1, keepdim=True)[:, None]  # (F, 1, 1, 3)
+    # The misreading's rotation in world axes: Rᵀ Rot(ω) R, and its translation Rᵀ τ.
+    turn = R.transpose(-1, -2) @ roma.rotvec_to_rotmat(misread[..., :3]) @ R  # (F, C, 3, 3)
+    shift = (R.transpose(-1, -2) @ misread[..., 3:, None])[..., 0]  # (F, C, 3)
+    moved = (crop[:, None] - centre) @ turn.transpose(-1, -2) + centre + shift[:, :, None]
+    seen = points[:, None].expand(frames, count, *points.shape[1:]).clone()
+    seen[:, :, rows] = moved
+    return seen
+
+
+def misread_energy(misread: torch.Tensor, rotation_sigma: float, translation_sigma: float) -> torch.Tensor:
+    """E_misread = ½ Σ_{f,c} ‖ω_fc‖² / σ_r² + ‖τ_fc‖² / σ_t²: a Gaussian prior on the crop misreadings of
+    ``misread_points`` ((F, C, 6): rotation vector in radians, translation in metres), with σ_r in
+    radians and σ_t in metres. Returns () energy."""
+    return 0.5 * ((misread[..., :3] ** 2).sum() / rotation_sigma ** 2
+                  + (misread[..., 3:] ** 2).sum() / translation_sigma ** 2)
 
 
 def camera_drift_energy(centers: torch.Tensor, initial_centers: torch.Tensor) -> torch.Tensor:

@@ -18,6 +18,7 @@ barrier, as in the paper.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -27,7 +28,7 @@ import torch
 
 from holocap.camera import Cameras
 from holocap.fit.energies import (camera_drift_energy, detector_pose_energy, eyelid_energy, landmark_energy,
-                                  landmark_spread, temporal_energy)
+                                  landmark_spread, misread_energy, misread_points, temporal_energy)
 from holocap.model import HumanModel, HumanParams, LandmarkSet
 from holocap.model.eyes import EyeContact
 from holocap.model.human_model import NUM_PHENOTYPES
@@ -43,6 +44,8 @@ BODY_VARIABLES = ("body_shape", "face_shape", "hand_shape", "expression", "tongu
 PLACEMENT_VARIABLES = ("global_orient", "transl")
 CAMERA_EXTRINSICS = ("camera_rotation", "camera_translation")
 CAMERA_FOCAL = ("camera_log_focal",)
+# The face mesh's misreading per frame and view (``holocap.fit.energies.misread_points``).
+READING_VARIABLES = ("face_misread",)
 
 
 @dataclass
@@ -61,6 +64,15 @@ class FitWeights:
     # Per m² of eyelid sunk into its eyeball beyond the model's own shapes (``eyelid_energy``): a
     # millimetre costs as much as one landmark √2 σ off.
     eyelids: float = 1.0e6
+    # The face mesh's σ in the fit, × this: its points' errors are correlated, so 478 of them carry far
+    # less than 478 independent readings. At the true bodies of the synthetic motion set their
+    # intraclass correlation is 0.45 (the body's 33 points: 0.15), a design effect 1 + (n − 1) ρ of
+    # 206 against the body's 5.9; relative to the body, σ × √(206 / 5.9) ≈ 6 (docs/BENCHMARKS.md).
+    face_sigma_scale: float = 6.0
+    # Prior σ of the face mesh's rigid misreading per frame and view (``misread_points``): rotation
+    # in degrees, translation in metres; None counts its points as independent (the paper).
+    face_misread_deg: float | None = 5.0
+    face_misread_m: float = 0.02
     priors: dict[str, float] = field(default_factory=lambda: {"pose": 1.0, "shape": 1.0, "expression": 1.0})
     robust_scale: float | None = 3.0  # Cauchy scale on σ-normalised residuals; None for plain least squares
 
@@ -77,8 +89,8 @@ def default_stages(num_cameras: int, iterations: int = 30) -> list[Stage]:
     refine = CAMERA_EXTRINSICS if num_cameras > 1 else CAMERA_FOCAL
     return [
         Stage("placement", PLACEMENT_VARIABLES, iterations),
-        Stage("body", PLACEMENT_VARIABLES + BODY_VARIABLES, 2 * iterations),
-        Stage("cameras", refine + PLACEMENT_VARIABLES + BODY_VARIABLES, iterations),
+        Stage("body", PLACEMENT_VARIABLES + BODY_VARIABLES + READING_VARIABLES, 2 * iterations),
+        Stage("cameras", refine + PLACEMENT_VARIABLES + BODY_VARIABLES + READING_VARIABLES, iterations),
     ]
 
 
@@ -205,10 +217,19 @@ class SequenceFit(ParamsOptimizer):
         self.base_cameras = cameras.to(dtype=dtype)
         self.initial_centers = self.base_cameras.centers.detach().clone()
         count = len(cameras)
+        faces = [index for index, s in enumerate(self.landmark_sets) if "face" in s.name]
+        starts = [0, *torch.cumsum(torch.tensor([len(s) for s in self.landmark_sets]), 0).tolist()]
+        # The face mesh's rows, whose crop misreadings the fit takes up (``misread_points``).
+        self.face_rows = slice(starts[faces[0]], starts[faces[0] + 1]) if faces else None
+        if self.face_rows is not None:  # a new tensor: as_tensor shares the observations' memory
+            scale = torch.ones(self.sigma.shape[-1], dtype=dtype)
+            scale[self.face_rows] = (weights or FitWeights()).face_sigma_scale
+            self.sigma = self.sigma * scale
         super().__init__(model, initial, priors, weights, extra_variables={
             "camera_rotation": torch.zeros(count, 3, dtype=dtype),
             "camera_translation": torch.zeros(count, 3, dtype=dtype),
             "camera_log_focal": torch.zeros(count, dtype=dtype),
+            "face_misread": torch.zeros(initial.num_frames, count, 6, dtype=dtype),
         })
         with torch.no_grad():
             self.initial_spread = landmark_spread(self.landmarks(self.params()))
@@ -249,13 +270,19 @@ class SequenceFit(ParamsOptimizer):
         with_eyes = self.eyes is not None and self.weights.eyelids > 0
         points, penetration = self._posed(params, with_eyes)
         K, R, t = self.camera_tensors()
-        terms = {
-            "landmarks": landmark_energy(points, K, R, t, self.base_cameras.dist, self.mean, self.sigma, self.visible,
-                                         self.weights.robust_scale),
+        seen_points, terms = points, {}
+        if self.face_rows is not None and self.weights.face_misread_deg is not None:
+            misread = self.variables["face_misread"]
+            seen_points = misread_points(points, self.face_rows, misread, R)
+            terms["face_misread"] = misread_energy(misread, math.radians(self.weights.face_misread_deg),
+                                                   self.weights.face_misread_m)
+        terms.update({
+            "landmarks": landmark_energy(seen_points, K, R, t, self.base_cameras.dist, self.mean, self.sigma,
+                                         self.visible, self.weights.robust_scale),
             "temporal": self.weights.temporal * temporal_energy(points, self.initial_spread),
             "camera_drift": self.weights.camera_drift * camera_drift_energy(-(R.transpose(1, 2) @ t[..., None])[..., 0],
                                                                               self.initial_centers),
-        }
+        })
         if self.detector_pose is not None and self.weights.detector_pose > 0:
             indices, targets, target_weights = self.detector_pose
             terms["detector_pose"] = self.weights.detector_pose * detector_pose_energy(points[:, indices], targets,
