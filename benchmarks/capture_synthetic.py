@@ -25,7 +25,9 @@ truth, in mm:
 
 ``--ablations`` adds, with all views and with one view, the paper's ablations (no DNN init, no
 optimisation, uniform σ, no pose prior, no temporal term), holocap's own (no left/right
-relabelling, no self-calibration of the rig, no detector 3D term) and two diagnostics: the true
+relabelling, no self-calibration of the rig, no detector 3D term, no consistency check, and the face
+mesh's points counted as independent readings — without the misreading nuisance, and without its
+σ factor as well) and two diagnostics: the true
 intrinsics (how much the field-of-view prior costs) and, with several views, the true cameras
 (the body's own error).
 
@@ -165,6 +167,10 @@ def variants(observations, cameras, chosen: list[int], iterations: int, priors: 
     yield "no pose prior", observations, full, {k: v for k, v in priors.items() if k != "pose"}
     yield "no temporal term", observations, replace(full, weights=replace(full.weights, temporal=0.0)), priors
     yield "no consistency check", observations, replace(full, consistency_check=False), priors
+    # The face mesh's correlated errors (FitWeights.face_sigma_scale, face_misread_deg): each part, then both.
+    yield "no face misreading", observations, replace(full, weights=replace(full.weights, face_misread_deg=None)), priors
+    yield "face points independent", observations, replace(full, weights=replace(
+        full.weights, face_misread_deg=None, face_sigma_scale=1.0)), priors
     if len(chosen) == 1:  # the term is used with one view only
         without = replace(full, weights=replace(full.weights, detector_pose=0.0))
         yield "no detector 3D term", observations, without, priors
