@@ -119,6 +119,28 @@ def test_same_lens_rigs_get_their_common_field_of_view(model, generator):
     np.testing.assert_allclose(found[True].numpy(), cameras.K[:, 0, 0].numpy(), rtol=0.03)
 
 
+def test_known_fields_of_view_give_each_camera_its_lens_and_bad_ones_are_refused(model, generator):
+    # Three lenses 1.3x longer than the prior assumes: their true long-side fields of view, given.
+    observations, cameras, truth, sets = synthetic_capture_problem(model, generator, frames=3, focal_scale=1.3)
+    sizes = cameras.image_size.numpy()
+    fields = [float(np.degrees(2 * np.arctan(0.5 * max(w, h) / float(cameras.K[c, 0, 0]))))
+              for c, (w, h) in enumerate(sizes)]
+    options = CaptureOptions(optimise=False, estimate_time_offsets=False, fov_deg=tuple(fields))
+    capture = fit_observations(model, observations, sizes, landmark_sets=sets, options=options)
+    np.testing.assert_allclose(capture.cameras.K.double().numpy(), cameras.K.double().numpy(), rtol=1e-6)
+    one = fit_observations(model, observations, sizes, landmark_sets=sets,
+                           options=replace(options, fov_deg=(fields[0],)))
+    torch.testing.assert_close(one.cameras.K[:, 0, 0].double(), cameras.K[:, 0, 0].double()[:1].expand(3),
+                               rtol=1e-6, atol=0.0)  # the test rig's cameras share one image size and lens
+    refusals = (((50.0, 60.0), "one per view \\(3\\), got 2"), ((200.0,), "between 0 and 180 degrees, got 200.0"))
+    for fov, message in refusals:
+        with pytest.raises(CaptureError, match=message):
+            fit_observations(model, observations, sizes, landmark_sets=sets, options=replace(options, fov_deg=fov))
+    with pytest.raises(CaptureError, match="only one of them"):
+        fit_observations(model, observations, sizes, landmark_sets=sets,
+                         options=replace(options, intrinsics=cameras.K.double().numpy()))
+
+
 def test_a_known_calibration_is_kept_and_gives_the_metric_body(model, generator):
     # Lenses 1.4x off the field-of-view prior: only the calibration can know them.
     observations, cameras, truth, sets = synthetic_capture_problem(model, generator, frames=3, focal_scale=1.4)

@@ -73,3 +73,13 @@ def test_capture_with_a_known_calibration_keeps_it_and_refuses_a_bad_file(tmp_pa
     bad.write_text("cameras: []\n")
     refused = CliRunner().invoke(app, ["capture", *map(str, videos), "--calibration", str(bad), "-o", str(out)])
     assert refused.exit_code == 1 and "rig.yaml" in refused.output and "Traceback" not in refused.output
+
+
+def test_capture_refuses_fields_of_view_that_do_not_fit_the_inputs(tmp_path):
+    videos = embedded_sample_videos()[:2]
+    unreadable = CliRunner().invoke(app, ["capture", *map(str, videos), "--fov", "wide", "-o", str(tmp_path / "a")])
+    assert unreadable.exit_code == 2 and "expected degrees" in unreadable.output
+    miscounted = CliRunner().invoke(app, ["capture", *map(str, videos), "--stop", "4", "--fov", "65,40,40",
+                                          "-o", str(tmp_path / "b")])
+    assert miscounted.exit_code == 1, miscounted.output
+    assert "one per view (2), got 3" in miscounted.output and "Traceback" not in miscounted.output

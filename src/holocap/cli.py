@@ -221,6 +221,17 @@ def embedded_sample_videos() -> list[Path]:
     return sorted(Path(str(path)) for path in folder.iterdir() if path.name.endswith(".mp4"))
 
 
+def _fields_of_view(text: str | None) -> tuple[float, ...] | None:
+    """``--fov``'s comma-separated degrees."""
+    if text is None:
+        return None
+    try:
+        return tuple(float(value) for value in text.split(","))
+    except ValueError:
+        raise typer.BadParameter(f"expected degrees, comma-separated (e.g. 65 or 65,40,40): got '{text}'",
+                                 param_hint="--fov") from None
+
+
 @app.command()
 def capture(
     inputs: list[Path] = typer.Argument(None, help="One video, image folder or image per camera "
@@ -238,6 +249,9 @@ def capture(
                                                 "kept as it is; cameras matched to inputs by name, else in order."),
     same_lens: bool = typer.Option(False, "--same-lens", help="All cameras are one make and model at one zoom: "
                                                               "their common field of view is estimated too."),
+    fov: str = typer.Option(None, "--fov", help="The cameras' fields of view across the long image side in "
+                                                "degrees, if known (one for all, or comma-separated, one per "
+                                                "input): kept instead of the 65° prior."),
     mirror_average: bool = typer.Option(
         True, "--mirror-average/--single-reading",
         help="Also read every frame mirrored and average the two readings; σ grows where they disagree "
@@ -261,7 +275,7 @@ def capture(
         cameras = None if calibration is None else load_calibration(calibration)
         model = HumanModel()
         options = CaptureOptions(iterations=iterations, height=height, window=window, overlap=overlap,
-                                 cameras=cameras, same_lens=same_lens, fps=fps)
+                                 cameras=cameras, same_lens=same_lens, fps=fps, fov_deg=_fields_of_view(fov))
         result = capture_inputs(inputs, out, options, model=model, stop=stop,
                                 detector=MediaPipeHolistic(mirror_average=mirror_average))
         animation = export_capture(out, "glb", model=model)  # what animators open first

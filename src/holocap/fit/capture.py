@@ -76,6 +76,11 @@ class CaptureOptions:
     estimate_time_offsets: estimate per-camera offsets from 2D motion (several views).
     intrinsics: (C, 3, 3) known camera matrices, one per input view, instead of the field-of-view
         prior (``holocap.camera.default_intrinsics``); they are then kept fixed.
+    fov_deg: each view's field of view across the long image side in degrees, known from the lens
+        (one value for every view, or one per input view), instead of the prior's 65°: square pixels
+        and a centred principal point (``default_intrinsics``); the focal lengths are then kept fixed.
+        Why: a rig of different lenses cannot share the prior's field of view, and the detections do
+        not fix a camera's focal length (docs/BENCHMARKS.md, "The face mesh's correlated errors").
     cameras: a known calibration (intrinsics, distortion and extrinsics;
         ``holocap.camera.load_calibration``): the cameras named as the views, or else one camera
         per view in the views' order. The rig is then kept as it is (no rig initialisation,
@@ -106,6 +111,7 @@ class CaptureOptions:
     estimate_time_offsets: bool = True
     weights: FitWeights = field(default_factory=FitWeights)
     intrinsics: np.ndarray | None = None
+    fov_deg: tuple[float, ...] | None = None
     cameras: Cameras | None = None
     initialise_from_detector: bool = True
     optimise: bool = True
@@ -313,6 +319,9 @@ def fit_observations(model: HumanModel, observations: Observations, image_sizes:
     start_time = time.perf_counter()
     landmark_sets = landmark_sets or [packaged_landmark_set(name) for name, _ in observations.landmark_sets]
 
+    if options.fov_deg is not None:
+        options = replace(options, fov_deg=None, intrinsics=_intrinsics_from_fov(options, image_sizes,
+                                                                                 len(observations.camera_names)))
     if options.intrinsics is not None and np.shape(options.intrinsics) != (len(observations.camera_names), 3, 3):
         raise CaptureError(f"intrinsics: expected one 3x3 matrix per view ({len(observations.camera_names)}), "
                            f"got an array of shape {np.shape(options.intrinsics)}")
@@ -435,6 +444,20 @@ def fit_observations(model: HumanModel, observations: Observations, image_sizes:
         summary["windows"] = windows
     return Capture(params, cameras.to(dtype=torch.float32), confidence, errors,
                    observations.timestamps[:, reference].astype(np.float64), summary)
+
+
+def _intrinsics_from_fov(options: CaptureOptions, image_sizes: np.ndarray, views: int) -> np.ndarray:
+    """(C, 3, 3) camera matrices of the views' known fields of view (``CaptureOptions.fov_deg``)."""
+    if options.intrinsics is not None or options.cameras is not None:
+        raise CaptureError("give the fields of view, known intrinsics or a known calibration: only one of them")
+    fields = list(options.fov_deg)
+    if len(fields) not in (1, views):
+        raise CaptureError(f"fields of view: give one for every view or one per view ({views}), got {len(fields)}")
+    if not all(0.0 < fov < 180.0 for fov in fields):
+        raise CaptureError(f"fields of view must lie between 0 and 180 degrees, got {', '.join(map(str, fields))}")
+    fields = fields * views if len(fields) == 1 else fields
+    return np.stack([default_intrinsics(int(w), int(h), float(fov)).numpy()
+                     for (w, h), fov in zip(np.asarray(image_sizes), fields)])
 
 
 # A calibration's image size may differ from its video's by this fraction per axis and be used
