@@ -87,9 +87,9 @@ def misread_points(points: torch.Tensor, rows: slice, misread: torch.Tensor, R: 
     478 points by one reading of the head's pose; when that reading is off by a few degrees, every
     point moves together. Counted as 478 independent errors of σ ~1–2 px, that one misreading
     outweighed the body's 33 points many times over, and the fit turned and moved the head to
-    follow it: with the true cameras on a synthetic walk, the face landmarks fitted closer than
-    the true body's (energy 7.6k vs 17.4k) while the head joint ended 52 mm off, 44 mm without the
-    face (docs/BENCHMARKS.md). A nuisance rigid motion per view and frame, held near zero by
+    follow it: with the true cameras on the synthetic motion set, the head joint ended 52 mm off,
+    44 mm without the face, and on its walk the face landmarks fitted closer than the true body's
+    (energy 7.6k vs 17.4k; docs/BENCHMARKS.md). A nuisance rigid motion per view and frame, held near zero by
     ``misread_energy``, takes up the shared part; the rest of the pattern (expression, face shape,
     the parallax of a turning head) still fits.
 

@@ -217,10 +217,9 @@ class SequenceFit(ParamsOptimizer):
         self.base_cameras = cameras.to(dtype=dtype)
         self.initial_centers = self.base_cameras.centers.detach().clone()
         count = len(cameras)
-        faces = [index for index, s in enumerate(self.landmark_sets) if "face" in s.name]
-        starts = [0, *torch.cumsum(torch.tensor([len(s) for s in self.landmark_sets]), 0).tolist()]
+        faces = [name for name, _ in observations.landmark_sets if "face" in name]
         # The face mesh's rows, whose crop misreadings the fit takes up (``misread_points``).
-        self.face_rows = slice(starts[faces[0]], starts[faces[0] + 1]) if faces else None
+        self.face_rows = observations.set_slice(faces[0]) if faces else None
         if self.face_rows is not None:  # a new tensor: as_tensor shares the observations' memory
             scale = torch.ones(self.sigma.shape[-1], dtype=dtype)
             scale[self.face_rows] = (weights or FitWeights()).face_sigma_scale
