@@ -283,10 +283,8 @@ DEEPMIMIC_VALUES_PER_FRAME = 44
 DEEPMIMIC_TO_MODEL = Rotation.from_euler("y", -90.0, degrees=True).as_matrix()
 # humanoid.urdf's joint origins are in units that pybullet loads at globalScaling 0.25 (metres).
 _URDF_METRES = 0.25
-# name, parent, offset from the parent (URDF units, the humanoid's axes), the frame columns of the
-# joint's rotation: 4 for a quaternion, 1 for a revolute angle about z, none for a rigid joint.
-# Joints the humanoid lacks (LowerBack, Neck, the head's and hand's ends, the clavicles, the toes)
-# are rigid points placed on its segments, so that every mapped source segment has a direction.
+
+
 def _deepmimic_side(side: str, sign: float, hip: int, knee: int, ankle: int, shoulder: int, elbow: int):
     """One side's leg and arm (``sign``: +1 right, at +z; -1 left), rows of `_DEEPMIMIC_SKELETON`."""
     return (
@@ -302,6 +300,10 @@ def _deepmimic_side(side: str, sign: float, hip: int, knee: int, ankle: int, sho
     )
 
 
+# name, parent, offset from the parent (URDF units, the humanoid's axes), the frame columns of the
+# joint's rotation: 4 for a quaternion, 1 for a revolute angle about z, none for a rigid joint.
+# Joints the humanoid lacks (LowerBack, Neck, the head's and hand's ends, the clavicles, the toes)
+# are rigid points placed on its segments, so that every mapped source segment has a direction.
 _DEEPMIMIC_SKELETON: tuple[tuple[str, str | None, tuple[float, float, float], tuple[int, ...]], ...] = (
     ("Hips", None, (0.0, 0.0, 0.0), (4, 5, 6, 7)),
     ("LowerBack", "Hips", (0.0, 0.0, 0.0), ()),
