@@ -97,7 +97,9 @@ def errors(estimate: np.ndarray, truth: np.ndarray, world: tuple | None, estimat
         scale, rotation, translation = world
         mapped = scale * estimate @ rotation.T + translation
         result["mpjpe_camera_aligned"] = float(np.linalg.norm(mapped - truth, axis=-1).mean() * 1000)
-    result["pa_mpjpe"] = procrustes_error(estimate, truth)
+    per_frame = procrustes_errors(estimate, truth)
+    result["pa_mpjpe"] = float(per_frame.mean())
+    result["pa_mpjpe_per_frame"] = per_frame.round(2).tolist()
     offset = estimate_in_camera[:, :1] - truth_in_camera[:, :1]
     aligned = estimate_in_camera - offset
     result["pelvis_aligned_mpjpe"] = float(np.linalg.norm(aligned - truth_in_camera, axis=-1).mean() * 1000)
@@ -107,13 +109,44 @@ def errors(estimate: np.ndarray, truth: np.ndarray, world: tuple | None, estimat
     return result
 
 
-def procrustes_error(estimate: np.ndarray, truth: np.ndarray) -> float:
-    """Mean per-point error (mm) after a per-frame similarity alignment of (F, N, 3) points."""
+def procrustes_errors(estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """(F,) mean per-point error (mm) of each frame after its own similarity alignment of (F, N, 3) points."""
     errors = []
     for a, b in zip(estimate, truth):
         s, r, t = umeyama(torch.as_tensor(a), torch.as_tensor(b))
         errors.append(np.linalg.norm((s * torch.as_tensor(a) @ r.T + t).numpy() - b, axis=-1).mean())
-    return float(np.mean(errors) * 1000)
+    return np.asarray(errors) * 1000
+
+
+def procrustes_error(estimate: np.ndarray, truth: np.ndarray) -> float:
+    """Mean per-point error (mm) after a per-frame similarity alignment of (F, N, 3) points."""
+    return float(procrustes_errors(estimate, truth).mean())
+
+
+def paired_difference(variant: list[np.ndarray], full: list[np.ndarray], block: int = 8, draws: int = 2000,
+                      seed: int = 0) -> tuple[float, float, float]:
+    """Mean per-frame PA-MPJPE difference (variant − full, mm) over the frames of all sequences, and
+    its 95% interval by a circular block bootstrap within each sequence.
+
+    Args:
+        variant, full: per sequence, (F_s,) per-frame errors of the same frames.
+    Why by hand: scipy.stats.bootstrap resamples independent observations, but a fitted sequence's
+    frames are not (the temporal term ties neighbours), so blocks of ``block`` consecutive frames
+    (wrapping around, so that the last frames count as often as the others) are resampled instead,
+    each sequence on its own (the sequences are the set, not a sample).
+    The interval covers the frames' variation only, not that of other sequences.
+    """
+    generator = np.random.default_rng(seed)
+    differences = [np.asarray(v, float) - np.asarray(f, float) for v, f in zip(variant, full)]
+    total = sum(len(d) for d in differences)
+    sums = np.zeros(draws)
+    for difference in differences:
+        size = min(block, len(difference))
+        starts = generator.integers(0, len(difference), size=(draws, -(-len(difference) // size)))
+        picked = difference[((starts[..., None] + np.arange(size)) % len(difference)).reshape(draws, -1)[:, :len(difference)]]
+        sums += picked.sum(axis=1)
+    low, high = np.percentile(sums / total, [2.5, 97.5])
+    return float(np.concatenate(differences).mean()), float(low), float(high)
 
 
 def vertex_errors(estimate: np.ndarray, truth: np.ndarray, parts: dict[str, list[np.ndarray]]) -> dict[str, float]:
@@ -272,6 +305,26 @@ def main() -> None:
             return f"{np.mean(values):.1f}" if values else "—"
 
         print(f"| {count} | {name} | " + " | ".join(mean(k) for k in keys) + f" | {len(rows)} |")
+    print_paired_differences(table)
+
+
+def print_paired_differences(table: dict[tuple[int, str], list[dict]]) -> None:
+    """Each variant's PA-MPJPE against the full method's on the same sequences and frames."""
+    rows = []
+    for (count, name), results in sorted(table.items(), key=lambda item: (-item[0][0], item[0][1])):
+        full = {row["scene"]: row for row in table.get((count, "full"), [])}
+        shared = [row for row in results if row["scene"] in full]
+        if name == "full" or not shared:
+            continue
+        mean, low, high = paired_difference([row["pa_mpjpe_per_frame"] for row in shared],
+                                            [full[row["scene"]]["pa_mpjpe_per_frame"] for row in shared])
+        verdict = "worse" if low > 0 else "better" if high < 0 else "not separated"
+        rows.append(f"| {count} | {name} | {mean:+.1f} | [{low:+.1f}, {high:+.1f}] | {verdict} | {len(shared)} |")
+    if rows:
+        print("\nPA-MPJPE minus the full method's, per frame (mm; 95% block-bootstrap interval over frames)")
+        print("| views | variant | difference | interval | | sequences |")
+        print("|---:|---|---:|---|---|---:|")
+        print("\n".join(rows))
 
 
 if __name__ == "__main__":

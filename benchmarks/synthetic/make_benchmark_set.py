@@ -20,7 +20,8 @@ temporal term, consistency check and self-calibration meet motion as videos have
     .venv/bin/python benchmarks/synthetic/make_benchmark_set.py --motion-set --out out/synth_motion
 
 (4 sequences x 4 views x 40 frames at 540p, 8 samples, same seed: 4701 s on the shared 2-core VM
-beside other jobs, 2026-12-14; the seed drew a run, a spin, a run again and a walk.)
+beside other jobs, 2026-12-14; the seed drew a run, a spin, a run again and a walk.) ``--scenes 8``
+extends it with a spin, a run, a kick and a run.
 """
 
 from __future__ import annotations
@@ -44,6 +45,9 @@ def main() -> None:
     parser.add_argument("--small", action="store_true", help="4 x 4 views x 20 frames at 540p, 8 samples")
     parser.add_argument("--motion-set", action="store_true",
                         help="DeepMimic clips, 4 x 4 views x 40 frames at 540p, 8 samples (with --quick: its preview)")
+    parser.add_argument("--scenes", type=int, default=None,
+                        help="this many sequences instead of the set's own count; each scene's seed depends only on "
+                             "its index, so a rerun with more extends a set without changing its first scenes")
     args = parser.parse_args()
 
     from holocap.model.motion import deepmimic_motion_dir
@@ -56,6 +60,8 @@ def main() -> None:
         spec.update(scenes=2, views=2, frames=4, res=128, samples=4)
     elif args.small:
         spec.update(SMALL)
+    if args.scenes is not None:
+        spec.update(scenes=args.scenes)
     motion_files = ([str(deepmimic_motion_dir() / f"humanoid3d_{clip}.txt") for clip in UPRIGHT_CLIPS]
                     if args.motion_set else None)
     config = SceneConfig(num_views=spec["views"], num_frames=spec["frames"], resolution=spec["res"],
