@@ -4,6 +4,7 @@
         --samples 4 --seed 20260101
     .venv/bin/python benchmarks/capture_synthetic.py out/synth_capture [--iterations 30] [--ablations] [--json F]
         [--views 4,1] [--variants NAMES] [--temporal W] [--glitches SHARE] [--single-reading]
+    .venv/bin/python benchmarks/capture_synthetic.py --summarise F.json [F.json ...]
 
 For every scene of a ``holocap synth`` dataset (the full benchmark set of
 ``benchmarks/synthetic/make_benchmark_set.py`` works too), MediaPipe Holistic observes each
@@ -21,7 +22,10 @@ truth, in mm:
 * with several views, the largest error of the cameras' rotations relative to the reference camera;
   with any, the largest focal-length error (%) and the fitted height's error (%) against the
   rendered person's (the model's height for the true body shape), and the share of the
-  detections the consistency check left out (%).
+  detections the consistency check left out (%);
+* each variant's PA-MPJPE minus the full method's on the same frames, with a 95% interval from a
+  block bootstrap over each sequence's frames (``paired_difference``): "worse" only where the
+  whole interval is above zero.
 
 ``--ablations`` adds, with all views and with one view, the paper's ablations (no DNN init, no
 optimisation, uniform σ, no pose prior, no temporal term), holocap's own (no left/right
@@ -211,7 +215,7 @@ def variants(observations, cameras, chosen: list[int], iterations: int, priors: 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("dataset", type=Path)
+    parser.add_argument("dataset", type=Path, nargs="?", help="a holocap synth dataset (not needed with --summarise)")
     parser.add_argument("--iterations", type=int, default=30)
     parser.add_argument("--ablations", action="store_true",
                         help="also run the ablations (with all views and with one view)")
@@ -222,8 +226,20 @@ def main() -> None:
     parser.add_argument("--temporal", type=float, default=None, help="FitWeights.temporal (default: the shipped one)")
     parser.add_argument("--glitches", type=float, default=0.0,
                         help="share of view-frames to corrupt with confident wrong readings (benchmarks/glitches.py)")
+    parser.add_argument("--summarise", type=Path, nargs="+", default=None, metavar="JSON",
+                        help="fit nothing: print the tables of earlier runs' --json files (e.g. one set's scenes run in parts)")
     add_reading_options(parser)
     arguments = parser.parse_args()
+    if arguments.summarise is not None:
+        table = {}
+        for path in arguments.summarise:
+            for row in json.loads(path.read_text()):
+                table.setdefault((row["views"], row["variant"]), []).append(row)
+        print_table(table)
+        print_paired_differences(table)
+        return
+    if arguments.dataset is None:
+        parser.error("a dataset is needed unless --summarise is given")
     detector = MediaPipeHolistic(mirror_average=arguments.mirror_average)
     model = HumanModel()
     joints = body_joint_set()
@@ -294,6 +310,12 @@ def main() -> None:
                           + ", ".join(f"{k} {v:.1f}" for k, v in result.items() if isinstance(v, float)), flush=True)
     if arguments.json is not None:
         arguments.json.write_text(json.dumps([row for rows in table.values() for row in rows], indent=1))
+    print_table(table)
+    print_paired_differences(table)
+
+
+def print_table(table: dict[tuple[int, str], list[dict]]) -> None:
+    """Each view count's and variant's figures, averaged over its sequences."""
     keys = ["mpjpe_camera_aligned", "pa_mpjpe", "pa_mpjpe_glitched", "pelvis_aligned_mpjpe", "acceleration_error", "pa_mpvpe_full", "pa_mpvpe_body",
             "pa_mpvpe_hands", "pa_mpvpe_face", "rig_rotation_max_deg", "focal_error_max_percent", "height_error_percent", "outliers_left_out_percent"]
     print("| views | variant | " + " | ".join(keys) + " | sequences |")
@@ -305,15 +327,14 @@ def main() -> None:
             return f"{np.mean(values):.1f}" if values else "—"
 
         print(f"| {count} | {name} | " + " | ".join(mean(k) for k in keys) + f" | {len(rows)} |")
-    print_paired_differences(table)
 
 
 def print_paired_differences(table: dict[tuple[int, str], list[dict]]) -> None:
     """Each variant's PA-MPJPE against the full method's on the same sequences and frames."""
     rows = []
     for (count, name), results in sorted(table.items(), key=lambda item: (-item[0][0], item[0][1])):
-        full = {row["scene"]: row for row in table.get((count, "full"), [])}
-        shared = [row for row in results if row["scene"] in full]
+        full = {row["scene"]: row for row in table.get((count, "full"), []) if "pa_mpjpe_per_frame" in row}
+        shared = [row for row in results if row["scene"] in full and "pa_mpjpe_per_frame" in row]
         if name == "full" or not shared:
             continue
         mean, low, high = paired_difference([row["pa_mpjpe_per_frame"] for row in shared],
