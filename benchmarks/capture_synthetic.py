@@ -61,6 +61,7 @@ os.environ.setdefault("HOLOCAP_CACHE_DIR", str(REPO / ".cache"))
 
 from detector_options import add_reading_options  # noqa: E402
 from glitches import inject_glitches  # noqa: E402
+from holocap.atomic import write_text_atomic  # noqa: E402
 from holocap.camera import load_cameras_json, umeyama  # noqa: E402
 from holocap.fit.capture import CaptureOptions, body_height, default_priors, fit_observations  # noqa: E402
 from holocap.fit.solver import FitWeights  # noqa: E402
@@ -308,8 +309,9 @@ def main() -> None:
                     table.setdefault((count, name), []).append(result)
                     print(f"{scene.name}, {count} views, {name}: "
                           + ", ".join(f"{k} {v:.1f}" for k, v in result.items() if isinstance(v, float)), flush=True)
-    if arguments.json is not None:
-        arguments.json.write_text(json.dumps([row for rows in table.values() for row in rows], indent=1))
+                    if arguments.json is not None:  # after every run, so that a stopped benchmark keeps its figures
+                        write_text_atomic(arguments.json, json.dumps([row for rows in table.values() for row in rows],
+                                                                     indent=1))
     print_table(table)
     print_paired_differences(table)
 
