@@ -163,14 +163,6 @@ def test_the_temporal_energy_leaves_steady_motion_free_and_charges_jitter():
     assert temporal_energy(steady[:2] + jitter[:2]) == 0  # two frames have no acceleration
 
 
-def test_the_temporal_energy_weighs_each_landmark():
-    points = torch.randn(6, 4, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(2))
-    each = [temporal_energy(points[:, i:i + 1]).item() for i in range(4)]
-    weights = torch.tensor([1.0, 0.0, 1 / 36, 2.0], dtype=torch.float64)
-    assert temporal_energy(points, point_weights=weights) == pytest.approx(each[0] + each[2] / 36 + 2 * each[3])
-    assert temporal_energy(points, point_weights=torch.ones(4)) == pytest.approx(sum(each))
-
-
 def test_the_size_relative_temporal_energy_cannot_be_lowered_by_shrinking_the_body():
     points = torch.randn(5, 30, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
     reference = landmark_spread(points)
@@ -298,23 +290,3 @@ def test_the_face_crops_misreading_is_taken_up_instead_of_turning_the_head(model
             fitted = model(fit.params(), landmark_sets=[joints], vertices=False).landmarks["body_joints"]
         errors[name] = float((fitted[0, joints.index("head")] - head).norm())
     assert errors["misread"] < 0.4 * errors["independent"], errors  # 2.9 against 0.84 mm when written
-
-
-def test_the_face_meshs_rows_count_in_the_temporal_term_as_in_the_landmark_term(model, generator):
-    """Its points move as one head: with σ × scale in the landmark term they weigh 1 / scale² in the
-    temporal term too, so that the head is not held stiller than the body against its own data."""
-    cameras = look_at_cameras([[0.0, 0.3, 3.0], [2.6, 0.4, 1.5]])
-    truth = random_params(model, 4, generator=generator)
-    joints = body_joint_set()
-    face = LandmarkSet("test_face", tuple(f"f{i}" for i in range(20)), np.arange(20)[:, None] * 37,
-                       np.ones((20, 1)), model.num_vertices)
-    observations = synthetic_observations(model, truth, cameras, [joints, face], 0.0, generator)
-    fit = SequenceFit(model, [joints, face], observations, cameras, truth, weights=FitWeights(face_sigma_scale=6.0))
-    with torch.no_grad():
-        points = fit.landmarks(fit.params())
-        _, terms = fit.energy()
-    weights = torch.ones(points.shape[1], dtype=points.dtype)
-    weights[len(joints):] = 1 / 36
-    expected = fit.weights.temporal * temporal_energy(points, fit.initial_spread, weights)
-    assert terms["temporal"] == pytest.approx(expected.item())
-    assert terms["temporal"] < 0.9 * fit.weights.temporal * temporal_energy(points, fit.initial_spread).item()

@@ -52,9 +52,8 @@ def landmark_spread(points: torch.Tensor) -> torch.Tensor:
     return ((points - points.mean(dim=1, keepdim=True)) ** 2).sum(-1).mean()
 
 
-def temporal_energy(points: torch.Tensor, reference_spread: torch.Tensor | float | None = None,
-                    point_weights: torch.Tensor | None = None) -> torch.Tensor:
-    """E_temp = Σ_{f,l} w_l ‖p_{f+1,l} − 2 p_{f,l} + p_{f−1,l}‖²: the 3D landmarks' acceleration, against jitter.
+def temporal_energy(points: torch.Tensor, reference_spread: torch.Tensor | float | None = None) -> torch.Tensor:
+    """E_temp = Σ_f ‖p_{f+1} − 2 p_f + p_{f−1}‖²: the 3D landmarks' acceleration, against jitter.
 
     The paper penalises the frame-to-frame distance (velocity) of its vertices. That pulls every
     moving landmark towards stillness: on the synthetic motion set (people walking, running,
@@ -69,14 +68,12 @@ def temporal_energy(points: torch.Tensor, reference_spread: torch.Tensor | float
 
     Args:
         points: (F, L, 3).
-        point_weights: (L,) ≥ 0, each landmark's weight w_l (None: 1 each).
     Returns:
         () energy, 0 for fewer than 3 frames.
     """
     if points.shape[0] < 3:
         return points.new_zeros(())
-    squared = ((points[2:] - 2.0 * points[1:-1] + points[:-2]) ** 2).sum(-1)
-    acceleration = (squared if point_weights is None else squared * point_weights.to(points.dtype)).sum()
+    acceleration = ((points[2:] - 2.0 * points[1:-1] + points[:-2]) ** 2).sum()
     if reference_spread is None:
         return acceleration
     return acceleration * reference_spread / landmark_spread(points).clamp(min=1e-6)

@@ -220,16 +220,10 @@ class SequenceFit(ParamsOptimizer):
         faces = [name for name, _ in observations.landmark_sets if "face" in name]
         # The face mesh's rows, whose crop misreadings the fit takes up (``misread_points``).
         self.face_rows = observations.set_slice(faces[0]) if faces else None
-        # Each landmark's weight in the temporal term: the face mesh's rows count 1 / scale² there
-        # too. Its points move almost as one (the head), so at full weight they held the head
-        # still 478 × as hard as one body point, and the σ × 6 of the landmark term would have left
-        # the head 36 × stiffer against its own data than the rest of the body (docs/BENCHMARKS.md).
-        self.temporal_point_weights = None
         if self.face_rows is not None:  # a new tensor: as_tensor shares the observations' memory
             scale = torch.ones(self.sigma.shape[-1], dtype=dtype)
             scale[self.face_rows] = (weights or FitWeights()).face_sigma_scale
             self.sigma = self.sigma * scale
-            self.temporal_point_weights = scale ** -2
         super().__init__(model, initial, priors, weights, extra_variables={
             "camera_rotation": torch.zeros(count, 3, dtype=dtype),
             "camera_translation": torch.zeros(count, 3, dtype=dtype),
@@ -284,8 +278,7 @@ class SequenceFit(ParamsOptimizer):
         terms.update({
             "landmarks": landmark_energy(seen_points, K, R, t, self.base_cameras.dist, self.mean, self.sigma,
                                          self.visible, self.weights.robust_scale),
-            "temporal": self.weights.temporal * temporal_energy(points, self.initial_spread,
-                                                                self.temporal_point_weights),
+            "temporal": self.weights.temporal * temporal_energy(points, self.initial_spread),
             "camera_drift": self.weights.camera_drift * camera_drift_energy(-(R.transpose(1, 2) @ t[..., None])[..., 0],
                                                                               self.initial_centers),
         })
